@@ -172,7 +172,7 @@ def _sdp_rows(data: dict[str, Any]) -> list[dict]:
 # Why a target can be missed: filled from this machine's measurements and profiles (see the profile blocks).
 WHY: dict[str, str] = {
     "hcc": (
-        "the history formulation's SDP is large by construction (method.md 10: O(N²) causal entries of 𝐋, "
+        "the history formulation's SDP is large by construction (docs/method.md 10: O(N²) causal entries of 𝐋, "
         "4275 variables for task 1 and 1425 for task 2 at N = 30, one PSD cone of size up to 92 per imposed "
         "chance stage: 48-57k rows); the profile puts nearly all the time inside the back-end's interior-point "
         "solve (KKT factorisations), not in hccbench's assembly. The speed-ups below cut the rounds to one "
@@ -430,7 +430,7 @@ def speedups_section(data: dict[str, Any]) -> list[str]:
         "## History formulation (`hcc`): measured speed-ups",
         "",
         "DIPC paper scenario, N = 30, chance on; each row is the default `hcc` minus one speed-up, on one back-end. "
-        "Already in before this benchmark (method.md 10): causal sparsity, null-space basis, thin factor, "
+        "Already in before this benchmark (docs/method.md 10): causal sparsity, null-space basis, thin factor, "
         "constraint generation for the chance LMIs, pre-stabilisation, block-diagonal Hessian cost.",
         "",
         "| back-end | settings | median | rounds per task | default median | default rounds | effect |",

@@ -258,7 +258,7 @@ def summarize(comp: Comparison) -> dict[str, CellOutcome]:
             info["prediction_terminal"] = _prediction_summary(run)
         terminal: dict[str, np.ndarray] = {}
         if run.status == "ok" and run.task_states and run.rollouts is not None:
-            keep = ~np.asarray(run.rollouts.diverged, dtype=bool)  # diverged runs are left out (method.md 7)
+            keep = ~np.asarray(run.rollouts.diverged, dtype=bool)  # diverged runs are left out (docs/method.md 7)
             for t, xs in zip(tasks, run.task_states, strict=True):
                 terminal[t.name] = np.ascontiguousarray(xs[keep, -1, : t.dim], dtype=float)
         if run.status == "ok" and run.rollouts is not None:  # every run (the clip metrics count all S)

@@ -1,6 +1,6 @@
-"""Monte-Carlo metrics of one comparison (method.md section 7), with 95 % confidence intervals.
+"""Monte-Carlo metrics of one comparison (docs/method.md section 7), with 95 % confidence intervals.
 
-All statistics are over the ``S'`` runs that did not diverge (``Rollouts.diverged``; method.md 7), at the
+All statistics are over the ``S'`` runs that did not diverge (``Rollouts.diverged``; docs/method.md 7), at the
 terminal stage ``τ = N`` unless stated. Notation: run ``s``, task ``i`` with position ``ϑ_i = g_i(q)``
 (``n_i`` axes), task state ``x_i = [ϑ_i; J_i q̇]`` (``d_i = 2 n_i``), goal ``ϑ^goal_i``, HCC terminal target
 ``μ^d_{i,N}`` (:meth:`Scenario.terminal_targets`), terminal bound ``Σ^d_i`` (positions).
@@ -208,7 +208,7 @@ def unbiased_covariance(pos: np.ndarray) -> np.ndarray:
 
 
 def variance_ratio_percent(var: np.ndarray, var_ref: np.ndarray) -> np.ndarray:
-    """``Ratio = 100 · var / var_ref`` (%), per axis (method.md 7; Table I's HCC/OSC ratio)."""
+    """``Ratio = 100 · var / var_ref`` (%), per axis (docs/method.md 7; Table I's HCC/OSC ratio)."""
     with np.errstate(divide="ignore", invalid="ignore"):
         return 100.0 * np.asarray(var, dtype=float) / np.asarray(var_ref, dtype=float)
 

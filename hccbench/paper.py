@@ -4,7 +4,7 @@
 comparison on the paper scenario ``dipc_paper`` with common random numbers (one noise bank for every
 controller, :func:`hccbench.evaluate.evaluate`): OSC without noise (the reference rollout ``scenario.X_ref``),
 OSC with noise, ``hcc`` with noise (the paper's history-feedback formulation, always present) and, as an
-extra column when it solves, ``hcc-sf`` (the per-stage formulation of method.md section 11). It then writes
+extra column when it solves, ``hcc-sf`` (the per-stage formulation of docs/method.md section 11). It then writes
 ``OUT/README.md``, ``OUT/table1.json``, ``OUT/fig1_tasks.png`` and ``OUT/fig2_terminal.png``
 (:func:`write_paper_report`).
 
@@ -766,7 +766,7 @@ def write_paper_report(
              "ours/paper of a near-zero quantity (e.g. the y means) is not informative. HCC w/ is the paper's "
              "formulation (`hcc`: history feedback, noise hierarchy, disturbance reconstruction); HCC-SF w/, when "
              "present, is an extra column (`hcc-sf`: per-stage covariance formulation with its own state-feedback "
-             "hierarchy, method.md 11), compared with the paper's HCC w/ value.")
+             "hierarchy, docs/method.md 11), compared with the paper's HCC w/ value.")
     L.append("")
     L += _md_table(["quantity", "column", "ours", "95 % CI", "CI method", "paper", "ours/paper", "note"],
                    [cell_row(c) for c in cells])
@@ -806,7 +806,7 @@ def write_paper_report(
                  "the constraint checks; '(whole prepare)' adds linearisation and lifting. Sizes are those of the "
                  "last round. The paper reports 809.4 s and 188.4 s (MATLAB + CVX + MOSEK, 3.4 GHz Core i7), "
                  "presumably including CVX modelling (not stated); its 'Iterations' column (12, 10) is not "
-                 "defined. HCC-SF costs are for its own hierarchy definition (state feedback, method.md 11) and "
+                 "defined. HCC-SF costs are for its own hierarchy definition (state feedback, docs/method.md 11) and "
                  "not equal to HCC's task-2 cost by design.")
         if any("†" in r[6] for r in sdp_rows):
             L.append("")
@@ -838,10 +838,10 @@ def write_paper_report(
     L.append("")
     L.append("L2 to the goal is Table I's; L2 to μ^d_N is the error to what HCC is asked to reach (the "
              "noise-free OSC terminal task position). e_mean = mean normalised terminal error "
-             "√((ϑ−μ^d)ᵀ(Σ^d)⁻¹(ϑ−μ^d)/n_i) (method.md 7). Chance = min over τ = 1..N of the fraction of runs "
+             "√((ϑ−μ^d)ᵀ(Σ^d)⁻¹(ϑ−μ^d)/n_i) (docs/method.md 7). Chance = min over τ = 1..N of the fraction of runs "
              "with ‖x_{i,τ} − μ̂_{i,τ}‖ ≤ ε_i on the full task state (positions and velocities), to be compared "
              "with η; the SDP imposes it at τ = 1..N−1 only (the terminal stage has the position bound Σ^d and "
-             "no constraint on the velocities, method.md 8.1), hence the second minimum. "
+             "no constraint on the velocities, docs/method.md 8.1), hence the second minimum. "
              "Promise = λ_max(Σ̂_N, Σ^d): the smallest c with Σ̂_N ⪯ c·Σ^d (≤ 1: the terminal "
              "bound is kept by the nonlinear Monte-Carlo).")
     L.append("")
@@ -887,7 +887,7 @@ def write_paper_report(
     if lin_rows:
         L.append("λ_max(A, B) = smallest c with A ⪯ c·B. The SDP guarantees pred ⪯ Σ^d on the linearised model "
                  "(S-2) (own task solved at the margin 0.95·Σ^d when preserving); the Monte-Carlo runs the "
-                 "nonlinear plant (method.md 5, 10: validation caveat).")
+                 "nonlinear plant (docs/method.md 5, 10: validation caveat).")
         L.append("")
         L += _md_table(["column", "task", "Σ^d", "linear prediction Σ_N", "Monte-Carlo Σ̂_N",
                         "pred/Σ^d", "MC/Σ^d (promise kept ≤ 1)", "MC/pred"], lin_rows)
@@ -1034,7 +1034,7 @@ def _discussion(
     L.append("")
     L.append("Both goals are mutually unreachable (|EE − pivot| would be 2.5 m > l1 + l2 = 2 m), so the arm is "
              "driven near its stretched singularity, where the reference is sensitive to K_p, K_d and λ "
-             "(method.md 8). Every mean and L2 error of Table I inherits this difference; the variances and "
+             "(docs/method.md 8). Every mean and L2 error of Table I inherits this difference; the variances and "
              "ratios depend on it less directly.")
     L.append("")
     # (c) cost
@@ -1089,7 +1089,7 @@ def _discussion(
                 )
         L.append("")
     # (e) linear vs nonlinear
-    L.append("**(e) Linear guarantee vs nonlinear Monte-Carlo (method.md 5, 10).** The terminal-covariance and "
+    L.append("**(e) Linear guarantee vs nonlinear Monte-Carlo (docs/method.md 5, 10).** The terminal-covariance and "
              "chance constraints hold on the linearised model (S-2) about the reference; Table I is a "
              "Monte-Carlo on the nonlinear plant (the paper does not say on which model it measured; its own HCC "
              "EE-x variance 0.021 > Σ^d = 0.02 suggests the nonlinear one).")
@@ -1102,7 +1102,7 @@ def _discussion(
                  "reference near the singularity (velocity channel, which the disturbance reconstruction of "
                  "P-38 does not see) and the curvature of the task map acting on the joint-space spread left "
                  f"free in the null directions (initial spread σ_q = {fmt_num(math.sqrt(st.q_cov[0, 0]))} rad; "
-                 "method.md 5).")
+                 "docs/method.md 5).")
     L.append("")
     # (f) the OSC baseline behind every ratio
     if mo:
@@ -1125,7 +1125,7 @@ def _discussion(
         if div:
             L.append(
                 f" {int(div)} of the OSC w/ runs diverged (|x| > 10³ or non-finite) and are excluded from its "
-                "statistics (method.md 7) and from the paired ratios; including them would only raise OSC's "
+                "statistics (docs/method.md 7) and from the paired ratios; including them would only raise OSC's "
                 "variance, so the OSC w/ variances are lower bounds and our ratios upper bounds in that respect."
             )
         L.append("")
@@ -1146,12 +1146,12 @@ def _discussion(
         )
         L.append(
             f"**(g) SDP times.** `hcc` on `{meta.get('solver', '')}`: {tparts}; paper: 809.4 s and 188.4 s with "
-            "MOSEK. Our task 2 carries the preserved task-1 constraints (method.md 3.5: terminal LMI and chance "
+            "MOSEK. Our task 2 carries the preserved task-1 constraints (docs/method.md 3.5: terminal LMI and chance "
             "LMIs of the higher task re-imposed), which the paper's formulation does not have, so its SDP is "
             "larger than task 1's in rows although it has fewer variables." + load
         )
         L.append("")
-    L.append(f"**(h) Model details the paper leaves open** (method.md 8): uniform slender rods, semi-implicit "
+    L.append(f"**(h) Model details the paper leaves open** (docs/method.md 8): uniform slender rods, semi-implicit "
              f"Euler with {st.substeps} substeps, {n} joints q = [x_cart, θ1, θ2]; Σ^d on positions only (E8); "
              "η_1 = η_2 = 0.99 with the nested ε rule; higher priorities preserved (3.5) with the 0.95 margin; "
              "TV-LQR pre-stabilisation; the paper's sample size is unknown, so our confidence intervals are the "
@@ -1231,7 +1231,7 @@ def run_paper(
     requests: list[tuple[str, str | None, dict[str, Any]]] = [("osc", None, {}), ("hcc", solver, {})]
     if include_sf:
         # hcc-sf solves its own hierarchy definition (higher priorities fixed as state-feedback gains,
-        # method.md 11); with the paper stack's "noise" hierarchy it would return "unsupported".
+        # docs/method.md 11); with the paper stack's "noise" hierarchy it would return "unsupported".
         requests.append(("hcc-sf", solver, {"hierarchy": "state"}))
     comp = evaluate(stack, seed, samples, requests, scenario=sc)
     runs = {r.label: r for r in comp.runs}

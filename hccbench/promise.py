@@ -14,7 +14,7 @@ Per scenario, variant and task:
 * the empirical chance level ``min_τ P̂(‖x_{i,τ} − μ̂_{i,τ}‖ ≤ ε_i)`` on the nonlinear plant over the stages the
   variant constrains (``1..N−1``, or ``1..N`` with a terminal chance constraint) with its Clopper-Pearson
   interval, and over ``1..N``;
-* the hierarchy-violation fraction ``HV_frac`` (method.md 7) against plain ``hcc``'s (the paper's, same horizon);
+* the hierarchy-violation fraction ``HV_frac`` (docs/method.md 7) against plain ``hcc``'s (the paper's, same horizon);
 * the preparation (solve) time and the extra time over the variant's base formulation.
 
 The iteration of ``hcc-iter`` uses its own noise bank (:data:`hccbench.hcc.iterative.ITERATION_SEED`), never an
@@ -91,7 +91,7 @@ VARIANTS: tuple[Variant, ...] = (
         {"execution": "markov"},
         "history",
         "hcc",
-        "the same SDP solution executed as Markov state feedback (method.md 5)",
+        "the same SDP solution executed as Markov state feedback (docs/method.md 5)",
     ),
     Variant(
         "hcc-sf",
@@ -100,7 +100,7 @@ VARIANTS: tuple[Variant, ...] = (
         {"hierarchy": "state"},
         "state",
         "hcc-sf",
-        "per-stage covariance SDP, state-feedback hierarchy (method.md 11)",
+        "per-stage covariance SDP, state-feedback hierarchy (docs/method.md 11)",
     ),
     Variant(
         "hcc-fast",
@@ -118,7 +118,7 @@ VARIANTS: tuple[Variant, ...] = (
         {"base": "hcc", "execution": "reconstruction", "correction": "none", "tol": 0.0, "iterations": 3, **_H},
         "history",
         "hcc",
-        "method.md 5's iterative covariance steering: re-linearise about the closed-loop mean",
+        "docs/method.md 5's iterative covariance steering: re-linearise about the closed-loop mean",
     ),
     Variant(
         "iter-hcc",
@@ -637,7 +637,7 @@ def render_readme(data: dict[str, Any], out: Path, command: str) -> str:
         "tightens the linear-model bounds until the nonlinear ratio is below 0.95 there, then the evaluation "
         "banks (other seeds) check it. This is a calibration, not a proof: it holds for the noise model, "
         "initial spread and horizon it was calibrated on.\n"
-        "* **Chance constraints**: imposed on stages 1..N−1 (method.md 8.1), and at N too where a variant "
+        "* **Chance constraints**: imposed on stages 1..N−1 (docs/method.md 8.1), and at N too where a variant "
         "solves with `terminal_chance` (column *chance stages*); the level over 1..N is shown separately, "
         "the terminal velocities are otherwise free.\n"
     )

@@ -854,7 +854,7 @@ def write_recording(
             apart when opened together.
         scenario: The comparison's scenario (robot, stack, references, noise-free reference rollout).
         runs: Controller runs by label, in display order; runs without rollouts (failed status) appear only
-            in the summary. Diverged runs are left out of every statistic (method.md §7).
+            in the summary. Diverged runs are left out of every statistic (docs/method.md §7).
         metrics: Optional per-label metrics (JSON-ready, possibly nested dicts) shown in the summary table.
         max_samples: Sample rollouts drawn as faint end-effector paths per controller.
 

@@ -2,8 +2,8 @@
 
 Grid (:func:`grid`): robots from 3 to 7 DoF (``dipc`` 3, ``ur5`` 6, ``z1`` 6, ``panda`` 7), 1 to all levels of
 their stack (derived with :func:`derive_stack`: the first ``m`` levels), horizons ``N ∈ {10, 20, 30, 40}``, and
-the HCC formulations ``hcc`` (history/disturbance feedback, method.md 3; Clarabel, and SCS on the DIPC and at
-N = 10), ``hcc-sf`` (per-stage covariance SDP, method.md 11; Clarabel) and ``hcc-fast`` (the same problem by the
+the HCC formulations ``hcc`` (history/disturbance feedback, docs/method.md 3; Clarabel, and SCS on the DIPC and at
+N = 10), ``hcc-sf`` (per-stage covariance SDP, docs/method.md 11; Clarabel) and ``hcc-fast`` (the same problem by the
 Riccati dual method). Every cell also runs OSC on the same noise bank, for the Monte-Carlo variance ratio.
 
 Stacks: the DIPC paper scenario; for the arms the reach stacks (``*_reach``) with the torque weight of the
@@ -596,8 +596,8 @@ def render(doc: dict[str, Any], out: Path) -> Path:
         "**Grid.** Robots DIPC (3 DoF, `dipc_paper`), UR5 and Z1 (6 DoF), Panda (7 DoF) (the arms: their `*_reach` "
         "stack with the acceleration-metric torque weight `Ru = 0.01 M(q0)^-1` of the `*_torque` stacks, no torque "
         "limits); 1 to all levels (the first m levels of the stack); N = 10, 20, 30, 40 (dt = 0.033 s). "
-        "Formulations: `hcc` (history feedback, method.md 3) on Clarabel, and on SCS for the DIPC and at N = 10 "
-        "with all levels; `hcc-sf` (per-stage SDP, method.md 11) on Clarabel; `hcc-fast` (the same problem by the "
+        "Formulations: `hcc` (history feedback, docs/method.md 3) on Clarabel, and on SCS for the DIPC and at N = 10 "
+        "with all levels; `hcc-sf` (per-stage SDP, docs/method.md 11) on Clarabel; `hcc-fast` (the same problem by the "
         f"Riccati dual method, Clarabel only as its fallback). {meta.get('samples')} Monte-Carlo runs per cell "
         "(seed 0, common random numbers with OSC), chance constraints on (the stacks' own settings), "
         f"{meta.get('cell_time_limit'):g} s limit per SDP stack.",

@@ -1,4 +1,4 @@
-"""The discrete stochastic plant (method.md S-1), its exact Jacobians, noise banks and rollouts.
+"""The discrete stochastic plant (docs/method.md S-1), its exact Jacobians, noise banks and rollouts.
 
 One control interval ``Δt``, zero-order-hold torque, ``n_sub`` substeps of semi-implicit Euler
 (``h = Δt / n_sub``)::
@@ -19,7 +19,7 @@ import numpy as np
 
 from hccbench.robot import Robot
 
-DIVERGENCE_BOUND = 1e3  # |x| above this (rad, m, rad/s) flags a run as diverged (method.md section 7)
+DIVERGENCE_BOUND = 1e3  # |x| above this (rad, m, rad/s) flags a run as diverged (docs/method.md section 7)
 
 
 @dataclass(frozen=True)

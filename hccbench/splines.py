@@ -1,4 +1,4 @@
-"""Task-space cubic spline references (method.md 6.1).
+"""Task-space cubic spline references (docs/method.md 6.1).
 
 ``s = t / T``, ``ϑ(t) = ϑ0 + (ϑ^goal − ϑ0)(3s² − 2s³)`` with zero boundary velocities, derivatives
 analytic, held constant for ``t > T``.

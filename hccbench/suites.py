@@ -31,8 +31,8 @@ from hccbench import registry
 from hccbench.errors import UsageError
 from hccbench.taskfile import TaskStack, resolve_task
 
-DEFAULT_SOLVER = "clarabel"  # method.md 8.1
-REFERENCE_CONTROLLER = "osc"  # variance ratios are relative to OSC w/ noise (method.md 7)
+DEFAULT_SOLVER = "clarabel"  # docs/method.md 8.1
+REFERENCE_CONTROLLER = "osc"  # variance ratios are relative to OSC w/ noise (docs/method.md 7)
 NOISE_FREE_LABEL = "osc w/o"  # the noise-free OSC reference rollout (scenario.X_ref)
 
 # Settings keys passed to SDP controllers for --sdp-time-limit (only to controllers that declare it in their
@@ -40,7 +40,7 @@ NOISE_FREE_LABEL = "osc w/o"  # the noise-free OSC reference rollout (scenario.X
 SDP_TIME_LIMIT_KEY = "time_limit"
 ACCURACY_KEY = "accuracy"
 HQP_SOLVER_KEY = "qp_solver"
-SF_STATE = {"hierarchy": "state"}  # hcc-sf solves the state-feedback hierarchy (method.md 11), named explicitly
+SF_STATE = {"hierarchy": "state"}  # hcc-sf solves the state-feedback hierarchy (docs/method.md 11), named explicitly
 
 
 @dataclass(frozen=True)
@@ -183,10 +183,10 @@ def _c(name: str, solvers: Sequence[str] = (), **settings: Any) -> ControllerSpe
 
 # -- the suites ----------------------------------------------------------------------------------------------
 # default: a cross-section that finishes in minutes on 2 cores. The HCC formulation of every suite but `paper` is
-# `hcc-fast` (method.md 8.1 "the fastest at equal cost", named explicitly): the method.md 11 problem solved by the
-# Riccati dual method, the same optimum as the `hcc-sf` SDP and 5-300x faster (reports/benchmarks/README.md:
-# DIPC N = 30 about 0.4 s vs 0.5-1 s, Panda N = 30 about 0.2 s vs 45-100 s, where the SDP's last level also
-# failed). The DIPC keeps the paper's history-feedback `hcc` (N = 10: it grows as O(N²) variables, method.md 10)
+# `hcc-fast` (docs/method.md 8.1 "the fastest at equal cost", named explicitly): the docs/method.md 11 problem
+# solved by the Riccati dual method, the same optimum as the `hcc-sf` SDP and 5-300x faster
+# (reports/benchmarks/README.md: DIPC N = 30 about 0.4 s vs 0.5-1 s, Panda N = 30 about 0.2 s vs 45-100 s, where the SDP's last level also
+# failed). The DIPC keeps the paper's history-feedback `hcc` (N = 10: it grows as O(N²) variables, docs/method.md 10)
 # because the cs-weighted ablation is measured against it.
 _DEFAULT_BASELINES = (_c("osc"), _c("hqp"))
 _DEFAULT_STACKS: tuple[SuiteEntry, ...] = (

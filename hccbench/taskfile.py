@@ -123,7 +123,7 @@ class TaskSpec:
         goal: Goal ``ϑ^goal_i`` (n_i,), m or rad.
         sigma_d: Terminal position covariance bound ``Σ^d_i`` (n_i x n_i), m².
         eta: Chance level ``η_i``.
-        eps: Chance radius ``ε_i`` (None: the chi rule of method.md section 4).
+        eps: Chance radius ``ε_i`` (None: the chi rule of docs/method.md section 4).
         Rx: Task-state weight (2 n_i x 2 n_i).
         Ru: Joint-torque weight (n x n).
     """

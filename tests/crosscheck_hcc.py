@@ -1,6 +1,6 @@
 """Independent second implementation of the history-feedback HCC task SDPs, written directly in cvxpy.
 
-This module is a *cross-check*: it re-derives method.md sections 1-4 without using the production
+This module is a *cross-check*: it re-derives docs/method.md sections 1-4 without using the production
 lifting/assembly code (``hccbench.hcc.lifting``, ``hccbench.hcc.sdp``, ``hccbench.controllers.hcc``). It only
 shares the plant Jacobians (``hccbench.sim.linearize``), the task output Jacobians
 (``Robot.task_output_jacobian``), the null-space basis (``hccbench.hcc.nullspace.nullspace_basis``) and the
@@ -17,13 +17,13 @@ Mathematics (deviation coordinates around the noise-free reference, pre-stabilis
 
 with the task-i torque ``U_i = 𝒵_i 𝐋_i + 𝒦^pre (δ𝐱-factor)`` for ``i = 1`` and
 ``U_i = 𝒵_i 𝐋_i + 𝒦^pre ℬ 𝒵_i 𝐋_i`` for ``i ≥ 2`` (the pre-stabiliser's reaction to task i's own torque is
-charged to task i, method.md 3.4), terminal LMI (S-11), chance LMIs (S-12) on *all* stages 1..N-1 (no
+charged to task i, docs/method.md 3.4), terminal LMI (S-11), chance LMIs (S-12) on *all* stages 1..N-1 (no
 constraint generation) and preservation of every higher task's terminal/chance constraints (3.5).
 
 Choices: the LMIs are written normalised, ``[[I, Σ̂^{-1/2} F], [·ᵀ, I]] ⪰ 0`` (the same sets as
 ``[[Σ̂, F], [·ᵀ, I]] ⪰ 0``; with the unnormalised form Clarabel failed or stalled on the UR5 case, whose
 bounds are ~1e-4); the own terminal bound is ``margin Σ^d`` when preserving and higher tasks are preserved
-at ``Σ^d``; the own chance bound is ``chance_margin c_i`` (method.md: 1; the production default is the
+at ``Σ^d``; the own chance bound is ``chance_margin c_i`` (docs/method.md: 1; the production default is the
 terminal margin) and higher tasks are preserved at ``c_j``; the terminal mean of a preserved task is kept
 (``S^pos m_{j,N} = μ^d_{j,N} − g_j(q^d_N)``). Supported stack options: noise hierarchy, chance on the full
 task state at τ = 1..N−1 (λ_max form) or off, ``μ_δ0 = 0`` (the reference starts at μ_q0).
@@ -270,7 +270,7 @@ def _stage_rows(d: int, t: int) -> slice:
 
 
 def charged_torque(m: CrossModel, i: int, X: np.ndarray, T: np.ndarray) -> np.ndarray:
-    """Torque charged to task ``i`` (method.md 3.4), factor or mean (column) form.
+    """Torque charged to task ``i`` (docs/method.md 3.4), factor or mean (column) form.
 
     ``i = 0``: ``T_1 + 𝒦^pre X`` (the task's own torque plus the whole pre-stabiliser torque on the joint state
     ``X``); ``i ≥ 1``: ``T_i + 𝒦^pre ℬ T_i`` (own torque plus the pre-stabiliser's reaction to it).
@@ -365,8 +365,8 @@ def evaluate_torques(m: CrossModel, sc: Scenario, torques: list[tuple[np.ndarray
 def _solve(prob: cp.Problem, solver: str, scs_eps: float, tol: float | None = None) -> tuple[str, list[dict]]:
     """Solve; returns the cvxpy status (or ``solver_error: ...``) and the attempts made.
 
-    Clarabel: default settings first, then a stronger static regularisation (method.md 11), then without
-    chordal decomposition (method.md 10 (6): it stalls or fails with NumericalError on the preserving
+    Clarabel: default settings first, then a stronger static regularisation (docs/method.md 11), then without
+    chordal decomposition (docs/method.md 10 (6): it stalls or fails with NumericalError on the preserving
     task-2 SDPs; without it the same problems solve in ~20 iterations, slowly: the dense 95 x 95 cone).
     """
     attempts: list[dict] = []
@@ -467,12 +467,12 @@ def solve_stack_cvxpy(
     Args:
         scenario: Scenario (robot, stack, reference).
         chance: ``"lmax"`` (S-12 on every stage 1..N−1, full task state) or ``"off"``.
-        prestabilize: TV-LQR pre-stabilisation (its torque charged as method.md 3.4 says).
+        prestabilize: TV-LQR pre-stabilisation (its torque charged as docs/method.md 3.4 says).
         preserve: Re-impose every higher task's terminal (at Σ^d) and chance constraints (3.5).
         margin: Own-task terminal bound factor when preserving (own bound ``margin Σ^d``; 1 without preserve).
         solver: ``"CLARABEL"`` or ``"SCS"``.
         horizon: Rebuild the scenario with this horizon (its reference is recomputed) when it differs.
-        chance_margin: Own-task chance bound factor when preserving (method.md: 1, only the terminal bound
+        chance_margin: Own-task chance bound factor when preserving (docs/method.md: 1, only the terminal bound
             has a margin; higher tasks are always preserved at ``c_j``).
         terminal_scale: Multiplies every Σ^d (huge values make the terminal constraints inactive; tests).
         K_pre: Explicit pre-stabiliser gains (N, n, 2n) instead of the built-in TV-LQR.

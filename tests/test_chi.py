@@ -1,4 +1,4 @@
-"""Chi-distribution helpers of the chance constraints (method.md section 4, erratum E14)."""
+"""Chi-distribution helpers of the chance constraints (docs/method.md section 4, erratum E14)."""
 
 from __future__ import annotations
 
@@ -17,7 +17,10 @@ EPS = [0.5, 1.0, 1.7, 2.5, 3.0, 3.644]
 
 
 def whittaker_real(eps: float, m: int) -> float:
-    """Real closed form of method.md §4: ``H = x^{(m−1)/2} e^{−x/2} M_{(m−1)/2, m/2}(x) / (m (m−1)!)``, x = ε²/2."""
+    """Real closed form of docs/method.md §4, x = ε²/2.
+
+    ``H = x^{(m−1)/2} e^{−x/2} M_{(m−1)/2, m/2}(x) / (m (m−1)!)``.
+    """
     x = mpmath.mpf(eps) ** 2 / 2
     val = (
         x ** ((m - 1) / mpmath.mpf(2))
@@ -84,7 +87,7 @@ def test_bounds_imply_the_chance_constraint() -> None:
 
 
 def test_paper_scenario_bounds() -> None:
-    # method.md §8: ε = 3.644, 3.644 and c = 1.0 (task 1, d = 4), 1.44 (task 2, d = 2)
+    # docs/method.md §8: ε = 3.644, 3.644 and c = 1.0 (task 1, d = 4), 1.44 (task 2, d = 2)
     stack = resolve_task("dipc_paper")
     ch = chance_setup(stack, resolve_options(stack, None))
     assert [c["dim"] for c in ch] == [4, 2]

@@ -1,4 +1,4 @@
-"""An independent Lagrangian model of the DIPC (method.md section 8) against the Pinocchio model.
+"""An independent Lagrangian model of the DIPC (docs/method.md section 8) against the Pinocchio model.
 
 Model (derived by hand below; sympy is not installed): cart of mass ``m0 = 5`` kg on x; two uniform slender
 rods of mass ``m1 = m2 = 1`` kg and length ``l1 = l2 = 1`` m, centre of mass at ``a_i = l_i/2``, inertia
@@ -27,7 +27,7 @@ terms cancel)::
     c_θ2 =  m2 l1 a2 s2 θ̇1²
     ∂V/∂q = [0, −g ((m1 a1 + m2 l1) s1 + m2 a2 s12), −g m2 a2 s12]
 
-End effector (method.md section 8): ``(x + l1 s1 + l2 s12, l1 c1 + l2 c12)``.
+End effector (docs/method.md section 8): ``(x + l1 s1 + l2 s12, l1 c1 + l2 c12)``.
 """
 
 from __future__ import annotations

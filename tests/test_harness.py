@@ -222,7 +222,8 @@ def test_ctrl_c_keeps_completed_cells_stops_workers_and_exits_130(tmp_path):
 # ---------------------------------------------------------------------------------------------- failures
 def test_failures_are_recorded_and_the_sweep_completes(tmp_path):
     """A real back-end failure (HCC's SDPs with a 1 µs time limit) and a comparison over the job time limit
-    (a stack with 4000 substeps per interval: about 15 s of simulation against a 4 s limit) are recorded as
+    (a stack with 20000 substeps per interval: about a minute of simulation against a 4 s limit, so it
+    cannot finish in time even on a quiet machine) are recorded as
     failures with their reasons; the other cells complete; failed cells run again next time, done ones not."""
     out = tmp_path / "f"
     quick = stack_file(tmp_path, "quick", 6)
@@ -241,7 +242,7 @@ def test_failures_are_recorded_and_the_sweep_completes(tmp_path):
     again = cells(out)
     assert {k: r["attempts"] for k, r in again.items()} == {k: 1 if r["status"] == "ok" else 2 for k, r in rows.items()}
     # a comparison over the job time limit is killed and recorded, the sweep goes on
-    slow = stack_file(tmp_path, "slow", 6, substeps=4000)
+    slow = stack_file(tmp_path, "slow", 6, substeps=20000)
     res = hccbench(
         "run", "--task", f"{slow},{quick}", "--controller", "osc", "--seeds", "2", "--time-limit", "4", *common
     )

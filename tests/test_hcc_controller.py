@@ -58,7 +58,7 @@ def paper10():
 
 @pytest.fixture(scope="module")
 def single10(paper10):
-    """Task 1 alone (chance on), along the same reference: its optimum is Markov (method.md §8.1)."""
+    """Task 1 alone (chance on), along the same reference: its optimum is Markov (docs/method.md §8.1)."""
     sc = paper10[0]
     stack = sc.stack.with_overrides(tasks=sc.stack.tasks[:1], damping=sc.stack.damping[:1])
     return _solved(replace(sc, stack=stack))

@@ -1,6 +1,6 @@
 """Two independent paths agree: the production HCC SDPs vs a second implementation written directly in cvxpy.
 
-The second path (``tests/crosscheck_hcc.py``) re-derives method.md sections 1-4 without the production lifting
+The second path (``tests/crosscheck_hcc.py``) re-derives docs/method.md sections 1-4 without the production lifting
 or assembly code: explicit products ``Φ(t, s)`` for (S-4), the thin exogenous factor (S-5), a full-size
 causal ``𝐋_i`` times a 0/1 mask, ``cp.sum_squares`` for (S-9), ``cp.bmat(...) >> 0`` for (S-11)/(S-12) on
 *all* chance stages (no constraint generation) and the preservation constraints of §3.5.
@@ -153,7 +153,7 @@ def test_single_task_without_active_bounds_is_the_lqr_optimum(dipc30, prestabili
 
     Causal disturbance feedback and state feedback are equivalent on the linear model, so the SDP over 𝐋_1
     must reach (and cannot beat) the stochastic LQR cost; with the pre-stabiliser the torque charged to task 1
-    is the total one, so the optimum is the same (pure re-parameterisation, method.md 2).
+    is the total one, so the optimum is the same (pure re-parameterisation, docs/method.md 2).
     """
     sc = dipc30
     res = solve_stack_cvxpy(sc, chance="off", prestabilize=prestabilize, n_tasks=1, terminal_scale=1e6)
@@ -300,7 +300,7 @@ def test_dipc_n10_chance_on_costs_agree(dipc10, mine_dipc10, backend):
 
 @needs_production
 def test_dipc_n10_chance_on_without_chance_margin_agrees(dipc10):
-    """method.md's literal definition (margin on the terminal bound only): ``chance_margin = 1``.
+    """docs/method.md's literal definition (margin on the terminal bound only): ``chance_margin = 1``.
 
     Task 1's chance constraints are then active at ``c_1`` on every stage 1..N−1 and task 2 must preserve them
     at the same ``c_1``: ``𝐋_2 = 0`` sits on the boundary of nine active LMIs and both paths stop
@@ -386,7 +386,7 @@ def test_dipc_n30_chance_on_costs_agree(backend):
 
 
 def test_psd_factor_is_thin(dipc30):
-    """The exogenous factor has exactly r_0 + N n_w columns (no zero columns, method.md 2)."""
+    """The exogenous factor has exactly r_0 + N n_w columns (no zero columns, docs/method.md 2)."""
     m = build_model(dipc30)
     assert m.Azeta.shape[1] == psd_factor(dipc30.stack.q_cov).shape[1] + dipc30.N * psd_factor(dipc30.stack.W).shape[1]
     assert np.linalg.norm(m.Azeta, axis=0).min() > 0

@@ -1,4 +1,4 @@
-"""Identities of the lifted linear model (method.md sections 1-3): S-2, S-4, S-5, S-7 and causality."""
+"""Identities of the lifted linear model (docs/method.md sections 1-3): S-2, S-4, S-5, S-7 and causality."""
 
 from __future__ import annotations
 
@@ -166,7 +166,7 @@ def test_pathwise_nullspace_property(dipc) -> None:
 
 
 def test_only_causal_entries_are_variables(dipc) -> None:
-    # free entries of 𝐋_i: Σ_τ p_τ r_τ (method.md §10: 4185 / 1395 at N = 30), pack/unpack round trip
+    # free entries of 𝐋_i: Σ_τ p_τ r_τ (docs/method.md §10: 4185 / 1395 at N = 30), pack/unpack round trip
     sc, m = dipc
     for i, tm in enumerate(m.tasks):
         loop = ClosedLoop(m.lifted, np.zeros(m.n * m.N), np.zeros((m.n * m.N, m.r)), m.mu0)

@@ -1,4 +1,4 @@
-"""The per-task HCC SDPs (method.md sections 3-4): exact answers, constraints met, statuses, paper scenario."""
+"""The per-task HCC SDPs (docs/method.md sections 3-4): exact answers, constraints met, statuses, paper scenario."""
 
 from __future__ import annotations
 
@@ -94,7 +94,7 @@ def test_objective_is_the_expected_cost_of_the_predictions() -> None:
         U = sol.torque_factor(t)
         J += np.trace(spec.Ru @ U @ U.T) + sol.torque_mean()[t] @ spec.Ru @ sol.torque_mean()[t]
     assert sol.tasks[0].objective == pytest.approx(J, rel=1e-7)
-    # active chance constraints: every stage 1..N-1 was added by constraint generation (method.md §8 (iii))
+    # active chance constraints: every stage 1..N-1 was added by constraint generation (docs/method.md §8 (iii))
     assert sol.tasks[0].info["active_chance_stages"]["ee"] == list(range(1, m.N))
     assert sol.tasks[0].info["cg_rounds"] >= 2
 
@@ -154,12 +154,12 @@ def test_paper_chance_off_n30(paper_off_30) -> None:
     sc, m, sol = paper_off_30
     check_stack(sc, m, sol)
     t1, t2 = sol.tasks
-    # sizes (method.md §10): 4185 / 1395 free entries; terminal LMI 2 + 90 (the 3 last-noise columns are
+    # sizes (docs/method.md §10): 4185 / 1395 free entries; terminal LMI 2 + 90 (the 3 last-noise columns are
     # constant and folded into the bound); task 2's own 1-D terminal bound is a SOC
     assert t1.info["n_free_L"] == 4185 and t2.info["n_free_L"] == 1395
     assert t1.info["sizes"]["largest_psd"] == 92 and t1.info["sizes"]["n_psd"] == 1
     assert t2.info["sizes"]["n_soc"] == 1 and t2.info["sizes"]["n_psd"] == 1  # own SOC + preserved task-1 LMI
-    assert t1.objective == pytest.approx(2121.08, rel=2e-2)  # method.md §8.1 reference figure (loose)
+    assert t1.objective == pytest.approx(2121.08, rel=2e-2)  # docs/method.md §8.1 reference figure (loose)
     assert sol.info["hierarchy"] == "noise" and t2.info["torque_cost"] == "own+reaction"
 
 
@@ -178,7 +178,7 @@ def test_paper_chance_on_n10(paper_on_10) -> None:
 
 
 def test_without_preservation_drift_coupling_breaks_task_one(paper_off_30) -> None:
-    # method.md §3.5 [checked]: the null-space projection alone does not keep task 1's terminal covariance
+    # docs/method.md §3.5 [checked]: the null-space projection alone does not keep task 1's terminal covariance
     sc, _, _ = paper_off_30
     stack = sc.stack.with_overrides(hcc={"preserve": False})
     m = build_model(sc)
@@ -203,7 +203,7 @@ def test_state_hierarchy_and_external_gains() -> None:
     Kf, _, res1 = sdp.markov_gains(loop1)
     assert np.allclose(t2.K_fixed, Kf) and res1.max() < 1e-5
     assert psd_le(terminal_pos_cov(sol, 0), stack.tasks[0].sigma_d)
-    # the noise definition is a different, harder problem for task 2 (method.md §11: 504 vs 9.1e4 at N = 30)
+    # the noise definition is a different, harder problem for task 2 (docs/method.md §11: 504 vs 9.1e4 at N = 30)
     noise = sdp.solve_stack(m, paper(10, chance="off"), make_solver("clarabel"))
     assert noise.ok and noise.tasks[0].objective == pytest.approx(t1.objective, rel=1e-9)
     assert t2.objective < noise.tasks[1].objective

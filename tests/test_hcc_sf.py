@@ -1,4 +1,4 @@
-"""hcc-sf, the per-stage covariance (state-feedback) HCC formulation (method.md section 11).
+"""hcc-sf, the per-stage covariance (state-feedback) HCC formulation (docs/method.md section 11).
 
 What is checked, each against something that would break if the code were wrong:
 * the assembled cones are the intended matrices (recursion slack, relaxation, terminal, chance) at a random
@@ -130,7 +130,7 @@ def test_recover_gain_exact_and_on_range():
 
 
 def test_assembled_cones_are_the_intended_matrices(dipc10, dipc10_solved):
-    """At a random point, every cone slack equals the matrix of method.md §11 built from the variables."""
+    """At a random point, every cone slack equals the matrix of docs/method.md §11 built from the variables."""
     model, tasks, opts, res = dipc10_solved
     sys2 = res.tasks[1].sys
     sdp = sf.assemble_task(model, tasks, 1, sys2, opts)
@@ -168,7 +168,7 @@ def test_assembled_cones_are_the_intended_matrices(dipc10, dipc10_solved):
             _, name, t = lab.split(":")
             k, t = [tk.name for tk in tasks].index(name), int(t)
             PG = tasks[k].chance_sel @ model.G[k][t]
-            c = tasks[k].chance_bound * (opts.margin if k == 1 else 1.0)  # own at the margin (method.md 3.5)
+            c = tasks[k].chance_bound * (opts.margin if k == 1 else 1.0)  # own at the margin (docs/method.md 3.5)
             want = c * np.eye(PG.shape[0]) - PG @ sol.Sigma[t] @ PG.T
             np.testing.assert_allclose(M, want, atol=1e-9 * max(1, np.abs(want).max()))
     assert seen == {"rec", "relax", "term", "chance"}
@@ -201,7 +201,7 @@ def test_single_task_loose_terminal_equals_riccati(q_cov):
 
 
 def cvxpy_optimum(model, tasks, opts, sys_, i, scale):
-    """Task i's SDP of method.md §11 written directly in cvxpy (no variable scaling, Ũ_0 = [Ũ_q, 0])."""
+    """Task i's SDP of docs/method.md §11 written directly in cvxpy (no variable scaling, Ũ_0 = [Ũ_q, 0])."""
     cp = pytest.importorskip("cvxpy")
     N, nx, n = model.N, model.nx, model.n
     Sig = [cp.Constant(model.Sigma0)] + [cp.Variable((nx, nx), symmetric=True) for _ in range(N)]
@@ -268,7 +268,7 @@ def test_dipc_gains_meet_every_constraint_exactly(dipc10_solved):
         assert r.info["exact_cost"] <= r.info["objective"] * (1 + 1e-4)  # the SDP value bounds the exact cost
         assert r.info["exact_cost"] == pytest.approx(r.info["objective"], rel=1e-3)
     assert exact_checks(model, tasks, opts, res.Sigma, 1) <= TOL
-    # the chance constraint of task 1 is active at its own bound margin·c_1 (method.md §8 pitfall iii)
+    # the chance constraint of task 1 is active at its own bound margin·c_1 (docs/method.md §8 pitfall iii)
     assert res.tasks[0].info["constraints_exact"]["ee"]["chance_ratio"] == pytest.approx(opts.margin, abs=1e-3)
 
 

@@ -1,4 +1,4 @@
-"""hcc-sf (per-stage covariance, state feedback, method.md §11) against hcc (history feedback, §3).
+"""hcc-sf (per-stage covariance, state feedback, docs/method.md §11) against hcc (history feedback, §3).
 
 On the linear model the optimal causal history policy of a single task is Markov, so task 1 of both
 formulations must have the same optimal cost and the same predicted covariances. Task 2 depends on *which*

@@ -1,4 +1,4 @@
-"""HQP baseline (method.md 6.3): agreement with OSC, strict hierarchy, bounds, back-end agreement."""
+"""HQP baseline (docs/method.md 6.3): agreement with OSC, strict hierarchy, bounds, back-end agreement."""
 
 from __future__ import annotations
 

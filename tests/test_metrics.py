@@ -1,4 +1,4 @@
-"""Monte-Carlo metrics (method.md 7): known answers on synthetic samples, and interval coverage."""
+"""Monte-Carlo metrics (docs/method.md 7): known answers on synthetic samples, and interval coverage."""
 
 from __future__ import annotations
 

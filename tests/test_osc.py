@@ -1,4 +1,4 @@
-"""Prioritised OSC (method.md 6.2): tracking on a fully actuated arm and strict priority of task 1."""
+"""Prioritised OSC (docs/method.md 6.2): tracking on a fully actuated arm and strict priority of task 1."""
 
 from __future__ import annotations
 

@@ -8,7 +8,7 @@ its retry ladder; the same solve took 1400 s for task 2 with the earlier ladder 
 decomposition off first), so the full-size regeneration (1000 runs, N = 30) is the ``@pytest.mark.slow`` test.
 
 The recomputations are independent of hccbench.metrics and hccbench.robot: the DIPC end-effector is
-``(x + sin θ1 + sin(θ1 + θ2), cos θ1 + cos(θ1 + θ2))`` (unit links, method.md 8), the cart x is ``q[0]``.
+``(x + sin θ1 + sin(θ1 + θ2), cos θ1 + cos(θ1 + θ2))`` (unit links, docs/method.md 8), the cart x is ``q[0]``.
 """
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""hcc-fast: the method.md section 11 problem solved by the Riccati dual method (hccbench/hcc/riccati_dual.py).
+"""hcc-fast: the docs/method.md section 11 problem solved by the Riccati dual method (hccbench/hcc/riccati_dual.py).
 
 What is checked, each against something that would break if the code were wrong:
 * the LQR sweep equals the Riccati recursion of hcc-sf (value and gains), its covariances the exact
@@ -181,7 +181,7 @@ def test_dipc_paper_same_optimum_as_the_sdp(dipc30):
 def test_arm_same_optimum_as_the_sdp_with_the_same_higher_gains():
     """UR5 reach (N = 10), levels EE and elbow: level 1 to 1e-4; level 2 solved by the SDP on the closed loop
     of the dual's level-1 gains reaches the dual's level-2 cost (the lower levels depend on which of the
-    non-unique optimal higher gains are fixed, method.md 11)."""
+    non-unique optimal higher gains are fixed, docs/method.md 11)."""
     sc = scenario("ur5_reach", 10)
     model, tasks, opts = sf.linear_model(sc), sf.tasks_from_scenario(sc), sf.options_from_stack(sc)
     fast = rd.solve_stack(model, tasks[:2], opts)

@@ -5,7 +5,7 @@
 - Malformed files (missing key, wrong type, wrong shape, a covariance that is not positive definite, an
   unknown robot, frame, key or section, a TOML syntax error) each raise a one-line
   :class:`~hccbench.errors.TaskFileError` that names the file and the key.
-- ``dipc_paper`` loads through the registry and carries the paper's numbers (method.md section 8).
+- ``dipc_paper`` loads through the registry and carries the paper's numbers (docs/method.md section 8).
 """
 
 from __future__ import annotations

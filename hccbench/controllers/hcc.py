@@ -1,9 +1,9 @@
-"""HCC controller plugin (method.md sections 3-5): solve the task SDPs offline, execute step by step.
+"""HCC controller plugin (docs/method.md sections 3-5): solve the task SDPs offline, execute step by step.
 
 ``prepare`` linearises the plant along the scenario's reference (``X_ref``/``U_ref``), solves the stack with
 :func:`hccbench.hcc.sdp.solve_stack`, and returns a batch policy in one of two realisations:
 
-* ``"reconstruction"`` (method.md §5 steps 1-4, the paper's P-38): ``ζ̂_0 = S_0^+(δx_0 − μ_δ0)``,
+* ``"reconstruction"`` (docs/method.md §5 steps 1-4, the paper's P-38): ``ζ̂_0 = S_0^+(δx_0 − μ_δ0)``,
   ``δu_τ = K_τ δx_τ + k_τ + Σ_{s≤τ} 𝐋(τ,s) ζ̂_s`` (``K = K^pre`` and ``𝐋 = Σ_i 𝒵_i 𝐋_i`` for the noise
   hierarchy), ``e_τ = δx_{τ+1} − A_τ δx_τ − B_τ δu_τ``, ``ζ̂_{τ+1} = W^{1/2,+} C^+ e_τ``;
 * ``"markov"``: ``δu_τ = K^M_τ δx_τ + k^M_τ`` with ``K^M_τ = Cov(δu_τ, δx_τ) Cov(δx_τ)^+``.

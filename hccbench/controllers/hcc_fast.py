@@ -1,4 +1,4 @@
-"""``hcc-fast``: the per-stage covariance problem of method.md section 11, solved by the Riccati dual method.
+"""``hcc-fast``: the per-stage covariance problem of docs/method.md section 11, solved by the Riccati dual method.
 
 Same problem, hierarchy, constraints, policy and predictions as ``hcc-sf`` (:mod:`hccbench.controllers.hcc_sf`);
 only the solution method differs: instead of the (S-14)/(S-15) SDP, the dual over the terminal and chance
@@ -41,10 +41,10 @@ FALLBACKS = ("sdp", "none")
 
 
 class HCCFast(Controller):
-    """HCC, per-stage covariance formulation (method.md 11) solved by the Riccati dual method."""
+    """HCC, per-stage covariance formulation (docs/method.md 11) solved by the Riccati dual method."""
 
     name = "hcc-fast"
-    description = "HCC, method.md 11 problem by a Riccati dual method (same optimum as hcc-sf; SDP fallback)"
+    description = "HCC, docs/method.md 11 problem by a Riccati dual method (same optimum as hcc-sf; SDP fallback)"
     uses_sdp = True  # the back-end is the fallback; the harness shares and caches the preparation
     SETTINGS: ClassVar[tuple[str, ...]] = (
         "hierarchy",

@@ -10,7 +10,7 @@ times of every iterate and the number of iterations.
 
 Settings (all optional; unknown names and bad values are a one-line :class:`~hccbench.errors.UsageError`):
 
-* ``base``: ``"hcc-fast"`` (default; method.md §11 problem by the Riccati dual, SDP fallback), ``"hcc-sf"``
+* ``base``: ``"hcc-fast"`` (default; docs/method.md §11 problem by the Riccati dual, SDP fallback), ``"hcc-sf"``
   (the same problem as an SDP) or ``"hcc"`` (the paper's history feedback, §3);
 * ``execution``: ``hcc`` only, ``"markov"`` (default) or ``"reconstruction"`` (the paper's P-38);
 * ``iterations`` (default 4): most solves; ``1`` runs the base formulation once (plus the measurement);

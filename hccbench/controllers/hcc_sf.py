@@ -1,4 +1,4 @@
-"""``hcc-sf``: HCC in the per-stage covariance (state-feedback) formulation, method.md section 11.
+"""``hcc-sf``: HCC in the per-stage covariance (state-feedback) formulation, docs/method.md section 11.
 
 ``prepare`` linearises along the scenario's noise-free reference ``(X_ref, U_ref)``, solves the task SDPs of
 :mod:`hccbench.hcc.sf` in priority order and returns the state-feedback policy
@@ -14,7 +14,7 @@ Hierarchy definitions (``stack.hcc["hierarchy"]``, overridable by the controller
 
 * ``"state"`` — this formulation's own: the higher-priority policies are fixed as *state-feedback gains*
   (they keep reacting to the real state, as OSC and HQP do).
-* ``"noise"`` — the history formulation's (``hcc``, method.md 3.3): higher-priority policies fixed as
+* ``"noise"`` — the history formulation's (``hcc``, docs/method.md 3.3): higher-priority policies fixed as
   *noise feedback*. By default ``hcc-sf`` returns status ``"unsupported"`` naming both definitions (the
   stacks' default is the paper's "noise", and its exact per-stage form below costs a state of dimension
   ``2n·i`` for task ``i``). The setting ``noise_hierarchy="augmented"`` solves it exactly on the augmented
@@ -84,7 +84,7 @@ class AugmentedPolicy(BatchPolicy):
 
     ``ξ_c`` is the state of the higher tasks' own closed loop (``copy``), started at ``ξ_{c,0} = μ̄_0 +
     S̄_0 ζ_0`` with ``ζ_0 = S_0^+ (δx_0 − μ_δ0)`` and driven by the reconstructed noise
-    ``ŵ_τ = (C W^{1/2})^+ (δx_{τ+1} − A_τ δx_τ − B_τ δu_τ)`` (exact on the linear model, method.md §5);
+    ``ŵ_τ = (C W^{1/2})^+ (δx_{τ+1} − A_τ δx_τ − B_τ δu_τ)`` (exact on the linear model, docs/method.md §5);
     ``e = δx − E_c ξ_c`` is the deviation caused by the last task.
 
     Args:
@@ -145,10 +145,10 @@ def _json(x: Any) -> Any:
 
 
 class HCCStateFeedback(Controller):
-    """HCC, per-stage covariance formulation with state-feedback gains (method.md section 11)."""
+    """HCC, per-stage covariance formulation with state-feedback gains (docs/method.md section 11)."""
 
     name = "hcc-sf"
-    description = "HCC, per-stage covariance SDP with state-feedback gains (method.md 11; fast path)"
+    description = "HCC, per-stage covariance SDP with state-feedback gains (docs/method.md 11; fast path)"
     uses_sdp = True
     # Settings declared to the harness. ``time_limit`` (whole stack, seconds) is accepted as well but not yet
     # declared, so that ``--sdp-time-limit`` keeps being reported as ignored for hcc-sf (tests/test_harness.py
@@ -190,8 +190,8 @@ class HCCStateFeedback(Controller):
         base: dict[str, Any] = {"formulation": "hcc-sf", "hierarchy": hierarchy}
         if hierarchy == "noise" and mode != "augmented":
             msg = (
-                "hcc-sf solves the 'state' hierarchy (higher priorities fixed as state-feedback gains, method.md "
-                "11) and this stack asks for 'noise' (fixed as noise feedback, method.md 3.3, the history "
+                "hcc-sf solves the 'state' hierarchy (higher priorities fixed as state-feedback gains, docs/method.md "
+                "11) and this stack asks for 'noise' (fixed as noise feedback, docs/method.md 3.3, the history "
                 "formulation's): use controller 'hcc', the setting hierarchy='state', or noise_hierarchy='augmented'"
             )
             return Policy(None, status=UNSUPPORTED, info={**base, "message": msg}, message=msg)

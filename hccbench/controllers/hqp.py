@@ -1,4 +1,4 @@
-"""Hierarchical QP baseline (Escande/Mansard style, one HQP per control step; method.md 6.3).
+"""Hierarchical QP baseline (Escande/Mansard style, one HQP per control step; docs/method.md 6.3).
 
 Decision ``z = (q̈, τ) ∈ R^{2n}``. With the hard constraints
 
@@ -28,9 +28,9 @@ the accelerations are fully determined and the remaining levels are skipped.
 accelerations (the DIPC paper scenario, whose goals are mutually unreachable, drives the arm there: with the
 plain HQP the joint velocities reach about 850 rad/s by τ = N and 21 of 50 noisy runs diverge). The optional
 setting ``damping = [λ_1, …]`` adds ``λ_k² ‖q̈ − q̈_{k−1}^*‖²`` to level k (damped least squares on the change
-made by that level); the default 0 is the plain method.md 6.3 HQP.
+made by that level); the default 0 is the plain docs/method.md 6.3 HQP.
 
-Desired task accelerations are those of the OSC (method.md 6.2, same gains and spline references):
+Desired task accelerations are those of the OSC (docs/method.md 6.2, same gains and spline references):
 ``a_k = ϑ̈^ref_k + K_d(ϑ̇^ref_k − J_k q̇) + K_p(ϑ^ref_k − g_k(q))``. The torque ``τ`` of the last solved level
 is applied.
 
@@ -66,7 +66,7 @@ if TYPE_CHECKING:
     from hccbench.conic import SDPSolver
     from hccbench.scenario import Scenario
 
-DEFAULT_RHO = 1e-6  # regulariser weight ρ on ‖z‖² (method.md 6.3)
+DEFAULT_RHO = 1e-6  # regulariser weight ρ on ‖z‖² (docs/method.md 6.3)
 DEFAULT_RANK_TOL = 1e-9  # relative singular-value threshold of the accumulated equality rows
 FORMULATIONS = ("auto", "nullspace", "equality")
 ACTIVE_SET_SOLVERS = ("daqp", "quadprog", "qpoases")  # "auto": null-space form for these, equality otherwise
@@ -224,7 +224,7 @@ def hqp_step(
     damping: tuple[float, ...] | list[float] | None = None,
     formulation: str = "auto",
 ) -> HQPResult:
-    """Strict-priority HQP (method.md 6.3) for one state.
+    """Strict-priority HQP (docs/method.md 6.3) for one state.
 
     Level k's objective on ``z = (q̈, τ)`` is ``½‖[J_k 0] z + (J̇_k q̇ − a_k)‖² + ½ρ‖z‖²`` (the factor ½ on both
     terms leaves the minimiser unchanged). Two exactly equivalent ways to impose the equalities
@@ -258,7 +258,7 @@ def hqp_step(
         options: Extra keyword arguments for the back-end (default: tight tolerances for iterative ones).
         rank_tol: Relative rank tolerance of the accumulated task equalities.
         damping: Optional ``λ_k`` per level: adds ``λ_k² ‖q̈ − q̈_{k−1}^*‖²`` to level k's objective
-            (damped least squares on the change this level makes; 0 = the plain method.md 6.3 HQP).
+            (damped least squares on the change this level makes; 0 = the plain docs/method.md 6.3 HQP).
         formulation: ``"auto"``, ``"nullspace"`` or ``"equality"`` (see above).
 
     Returns:

@@ -1,4 +1,4 @@
-"""Prioritised, dynamically consistent Operational Space Control (method.md 6.2).
+"""Prioritised, dynamically consistent Operational Space Control (docs/method.md 6.2).
 
 Desired task accelerations ``a_k = ϑ̈ref + K_d(ϑ̇ref − J_k q̇) + K_p(ϑref − g_k(q))``; with ``N_{<1} = I``,
 ``τ = 0``::
@@ -9,7 +9,7 @@ Desired task accelerations ``a_k = ϑ̈ref + K_d(ϑ̇ref − J_k q̇) + K_p(ϑre
 
 then ``τ ← τ + N_{<m+1}ᵀ(b − K_q q̇)`` (the ``b`` term only when the stacked task dimension is below n):
 bias compensation and optional damping in the remaining null space
-(an addition to method.md 6.2, which leaves a redundant arm's null space in free fall; see ``osc_torque``).
+(an addition to docs/method.md 6.2, which leaves a redundant arm's null space in free fall; see ``osc_torque``).
 ``(A)^{-1}_λ = (A² + λ²I)^{-1} A`` is the damped inverse.
 Without damping and with a full-rank stacked Jacobian this gives ``ϑ̈_k = a_k`` for every task.
 """
@@ -46,7 +46,7 @@ def osc_torque(
     posture_damping: float = 0.0,
     Minv: np.ndarray | None = None,
 ) -> np.ndarray:
-    """Prioritised OSC torque (method.md 6.2) for one state.
+    """Prioritised OSC torque (docs/method.md 6.2) for one state.
 
     Args:
         M: Inertia (n, n).
@@ -73,11 +73,11 @@ def osc_torque(
         tau = tau + Jk.T @ F
         Jbar = Mi @ Jk.T @ Lam
         Nc = Nc - Jbar @ Jk
-    # Bias compensation (and optional damping) in the remaining null space. method.md 6.2 starts from τ = 0
+    # Bias compensation (and optional damping) in the remaining null space. docs/method.md 6.2 starts from τ = 0
     # and compensates b only through the task-space terms, which leaves the null space of a redundant arm in
     # free fall under gravity; adding N_{<m+1}ᵀ b is what OSC users do and changes no task acceleration
     # (J_k M^{-1} N_{<m+1}ᵀ = 0). It is applied only when the stacked task dimension is below n, so a
-    # square stack such as the DIPC's keeps method.md's torque exactly.
+    # square stack such as the DIPC's keeps docs/method.md's torque exactly.
     if sum(J.shape[0] for J in Js) < n:  # a residual null space exists (redundant robot)
         tau = tau + Nc.T @ b
     if posture_damping > 0.0:

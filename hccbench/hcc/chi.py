@@ -1,4 +1,4 @@
-"""Chi-distribution helpers for the chance constraints (method.md section 4).
+"""Chi-distribution helpers for the chance constraints (docs/method.md section 4).
 
 ``H(ε) = P(‖z‖ ≤ ε)`` for ``z ~ N(0, I_d)`` is the CDF of the χ distribution with ``d`` degrees of freedom,
 ``H(ε) = P(d/2, ε²/2)`` (regularised lower incomplete gamma) = ``chi2.cdf(ε², d)``. The paper's (P-32) with

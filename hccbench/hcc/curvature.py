@@ -10,7 +10,7 @@ spread ``q ~ N(μ, Σ_q)`` the task position ``ϑ = g(q)`` has, to second order
 (Gaussian moments: ``E δ = 0``, third moments vanish, so the cross term ``E[J δ · δᵀ H δ]`` is zero, and
 ``Cov(δᵀ H_a δ, δᵀ H_b δ) = 2 tr(H_a Σ H_b Σ)``). The second term of (C-2) is positive semidefinite (it is the
 Gram matrix ``½ ⟨Σ^{1/2} H_a Σ^{1/2}, Σ^{1/2} H_b Σ^{1/2}⟩_F``), so curvature can only *add* task covariance on top
-of the linear prediction for a Gaussian joint distribution: this is the "curvature floor" of method.md §5.
+of the linear prediction for a Gaussian joint distribution: this is the "curvature floor" of docs/method.md §5.
 
 The Hessians are central finite differences of the (analytic, Pinocchio) task Jacobians,
 ``H_a[:, k] ≈ (J_a(q + h e_k) − J_a(q − h e_k)) / 2h`` (symmetrised), error O(h²).

@@ -1,7 +1,7 @@
 """Iterative HCC: re-linearise about the closed-loop mean and correct the bounds by the measured model error.
 
 HCC's terminal-covariance and chance constraints hold on the linear model (S-2) along the linearisation
-trajectory; on the nonlinear plant the task covariance exceeds them (method.md §5, §10). This module closes the
+trajectory; on the nonlinear plant the task covariance exceeds them (docs/method.md §5, §10). This module closes the
 loop between the SDP and the nonlinear plant (docs/promise.md has the derivation and the measurements):
 
 for ``k = 0, 1, …`` (at most ``iterations`` solves)
@@ -74,9 +74,9 @@ class IterSettings:
     """Settings of the iteration (validated by :meth:`check`); the defaults are the default configuration.
 
     Attributes:
-        base: ``"hcc"`` (history feedback, method.md §3), ``"hcc-sf"`` (per-stage SDP, state feedback, §11) or
+        base: ``"hcc"`` (history feedback, docs/method.md §3), ``"hcc-sf"`` (per-stage SDP, state feedback, §11) or
             ``"hcc-fast"`` (the same per-stage problem by the Riccati dual method).
-        execution: ``hcc`` only: ``"reconstruction"`` or ``"markov"`` (method.md §5).
+        execution: ``hcc`` only: ``"reconstruction"`` or ``"markov"`` (docs/method.md §5).
         iterations: Maximum number of SDP solves (1: the base formulation, nothing iterated).
         relinearize: Re-linearise about the tracked closed-loop mean between iterates.
         correction: ``"empirical"``, ``"curvature"`` or ``"none"`` (module docstring).
@@ -90,7 +90,7 @@ class IterSettings:
         null_level: Weight ``w`` of a residual null-space level (:func:`null_level_task`): an extra lowest-
             priority joint-space task with ``R_x = diag(0, w I)`` on the joint velocities, solved in the null
             space of every task (0: off; skipped where no null space is left, e.g. the DIPC).
-        terminal_chance: Chance constraint at ``τ = N`` too (method.md 8.1 leaves the terminal velocities
+        terminal_chance: Chance constraint at ``τ = N`` too (docs/method.md 8.1 leaves the terminal velocities
             free): ``"stack"`` (the stack's ``[hcc] terminal_chance``), ``"on"``, ``"off"``, or ``"auto"`` (on;
             off again when the first solve fails with it).
         backtracks: Retries of a failed corrected solve with the correction halved (see :func:`iterate`).

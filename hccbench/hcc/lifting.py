@@ -1,4 +1,4 @@
-"""The linear model along the reference and its lifted (stacked) form (method.md sections 1-3).
+"""The linear model along the reference and its lifted (stacked) form (docs/method.md sections 1-3).
 
 Deviation coordinates ``δx_τ = x_τ − x^d_τ``, ``δu_τ = u_τ − u^d_τ`` around the noise-free reference::
 

@@ -1,4 +1,4 @@
-"""Dynamically consistent null-space bases of the higher-priority tasks (method.md 3.2, S-7).
+"""Dynamically consistent null-space bases of the higher-priority tasks (docs/method.md 3.2, S-7).
 
 For task ``i ≥ 2``, ``Z_i`` is an orthonormal basis of ``ker(J_{<i} M^{-1})``, the torques that produce zero
 instantaneous acceleration of every higher-priority task at the reference configuration. Rank deficiency

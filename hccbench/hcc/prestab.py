@@ -1,4 +1,4 @@
-"""Finite-horizon discrete Riccati recursion and the TV-LQR pre-stabiliser (method.md section 2).
+"""Finite-horizon discrete Riccati recursion and the TV-LQR pre-stabiliser (docs/method.md section 2).
 
 For ``δx_{τ+1} = A_τ δx_τ + B_τ δu_τ + C w_τ`` and the cost
 ``E[Σ_{τ=0}^{N−1} (δx_τᵀ Q_τ δx_τ + δu_τᵀ R_τ δu_τ) + δx_Nᵀ Q_N δx_N]`` the optimal policy is
@@ -10,7 +10,7 @@ For ``δx_{τ+1} = A_τ δx_τ + B_τ δu_τ + C w_τ`` and the cost
 and the optimal expected cost is ``μ_0ᵀ P_0 μ_0 + tr(P_0 Σ_0) + Σ_{τ=0}^{N−1} tr(P_{τ+1} C W Cᵀ)``.
 
 The pre-stabiliser ``K^pre`` is the TV-LQR gain with ``Q = I``, ``R = 10⁻² I`` (``P_N = I``); it only
-re-parameterises the causal linear policy class (method.md section 2) and conditions the lifted model.
+re-parameterises the causal linear policy class (docs/method.md section 2) and conditions the lifted model.
 """
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""Riccati dual method for the per-stage covariance problem of method.md section 11 (``hcc-fast``).
+"""Riccati dual method for the per-stage covariance problem of docs/method.md section 11 (``hcc-fast``).
 
 Task ``i``'s problem on its system ``ξ_{τ+1} = Ā_τ ξ_τ + B̄_τ ũ_τ + C̄ w_τ`` (:class:`hccbench.hcc.sf.TaskSystem`)
 is, with the policy ``ũ_τ = K_τ ξ_τ``,

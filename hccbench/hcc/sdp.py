@@ -1,4 +1,4 @@
-"""Assembly and solution of the per-task covariance-steering SDPs (method.md sections 3-4, S-6 to S-13).
+"""Assembly and solution of the per-task covariance-steering SDPs (docs/method.md sections 3-4, S-6 to S-13).
 
 Task ``i`` owns the torque ``δu_{i,τ} = Z_{i,τ}(v_{i,τ} + Σ_{s≤τ} L_i(τ,s) ζ_s)`` (S-6). With the fixed
 higher-priority policies inside a *base* closed loop (state factor ``X^0``, mean ``x̄^0``) the stacked joint
@@ -18,7 +18,7 @@ The SDP (S-9)-(S-12) is written straight into a :class:`~hccbench.conic.ConicPro
   Alternatively (``cost_form="aux"``) every variable-dependent entry of the four affine expressions gets an
   auxiliary variable ``t = s·(affine)`` (zero-cone rows) with ``P = 2I`` on ``t``. Entries that depend on no
   variable (e.g. the τ = 0 state term) go to ``offset``. ``s = 1/√scale`` with ``scale = max(1, J(0))``
-  conditions the objective (method.md section 11); the reported ``J`` is recomputed from the dense policy.
+  conditions the objective (docs/method.md section 11); the reported ``J`` is recomputed from the dense policy.
 * terminal (S-11): ``[Σ̂ − D Dᵀ, F_var; F_varᵀ, I] ⪰ 0`` where ``F_var`` are the columns of
   ``S^pos F_{i,N}`` that depend on variables and ``D`` the constant ones (the latest noise), which is the
   same constraint ``S^pos F F ᵀ S^posᵀ ⪯ Σ̂`` with a smaller cone; a 1-D bound is the SOC
@@ -147,7 +147,7 @@ def stage_rows(X: np.ndarray, t: int, size: int) -> np.ndarray:
 
 
 def markov_gains(loop: ClosedLoop, rcond: float = 1e-10) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Markov state-feedback realisation ``δu_τ = K_τ δx_τ + k_τ`` of a closed loop (method.md section 5).
+    """Markov state-feedback realisation ``δu_τ = K_τ δx_τ + k_τ`` of a closed loop (docs/method.md section 5).
 
     ``K_τ = Cov(δu_τ, δx_τ) Cov(δx_τ)^+ = U_τ X_τ^+`` and ``k_τ = ū_τ − K_τ x̄_τ`` (exact means).
 
@@ -746,7 +746,7 @@ def solve_sdp(
     cost_form: str = "hessian",
     warm_start: bool = True,
 ) -> SDPOutcome:
-    """Solve one task SDP with constraint generation for the chance stages (method.md section 4).
+    """Solve one task SDP with constraint generation for the chance stages (docs/method.md section 4).
 
     Round 0 imposes each block's ``chance_initial`` stages; after every solve the chance value of every
     candidate stage is evaluated on the exact factor and the violated stages (value > bound·(1 + cg_tol))
@@ -1035,7 +1035,7 @@ class HCCSolution:
         return {tm.name: TaskPrediction(self.task_mean(i), self.task_cov(i)) for i, tm in enumerate(self.model.tasks)}
 
     def markov_gains(self) -> tuple[np.ndarray, np.ndarray]:
-        """Markov realisation ``δu_τ = K_τ δx_τ + k_τ``: ``K`` (N, n, 2n), ``k`` (N, n) (method.md §5)."""
+        """Markov realisation ``δu_τ = K_τ δx_τ + k_τ``: ``K`` (N, n, 2n), ``k`` (N, n) (docs/method.md §5)."""
         K, k, _ = markov_gains(self.loop)
         return K, k
 
@@ -1102,7 +1102,7 @@ def resolve_options(stack: TaskStack, options: dict[str, Any] | None) -> dict[st
         if ("hcc", k) in _CHOICES and v not in _CHOICES[("hcc", k)]:
             raise UsageError(f"HCC option {k}={v!r} is not one of {', '.join(_CHOICES[('hcc', k)])}")
         opts[k] = v
-    if opts.get("hierarchy") == "auto":  # each formulation's own definition (method.md 8.1): the paper's
+    if opts.get("hierarchy") == "auto":  # each formulation's own definition (docs/method.md 8.1): the paper's
         opts["hierarchy"] = "noise"
     return opts
 
@@ -1179,7 +1179,7 @@ def make_data(
 
     ``torque_cost``: ``"total"`` charges ``𝒦X + 𝐋_base + 𝒵𝐋`` (task 1: pre-stabiliser included),
     ``"own+reaction"`` charges ``𝒵𝐋 + 𝒦ℬ𝒵𝐋`` (noise hierarchy, i ≥ 2: the pre-stabiliser's reaction to the
-    task's own torque), ``"own"`` charges ``𝒵𝐋`` only (state hierarchy, i ≥ 2, as method.md section 11).
+    task's own torque), ``"own"`` charges ``𝒵𝐋`` only (state hierarchy, i ≥ 2, as docs/method.md section 11).
     With ``torque_limits`` the torque chance constraints (T-1) act on the *total* torque of the levels so far
     (whatever is charged to the cost), with the share ``torque_kappa`` of the stochastic room.
     """
@@ -1258,7 +1258,7 @@ def solve_stack(
     fixed_gains: Sequence[np.ndarray | None] | None = None,
     torque_limits: TorqueLimits | None = None,
 ) -> HCCSolution:
-    """Solve the task SDPs in priority order (method.md section 3.6).
+    """Solve the task SDPs in priority order (docs/method.md section 3.6).
 
     Hierarchy definitions (``stack.hcc["hierarchy"]`` or ``options``): ``"noise"`` (the paper's, §3.3) fixes
     the higher policies as disturbance feedback (task i's base loop
@@ -1267,8 +1267,8 @@ def solve_stack(
     ``A + B K^f_i``, ``K^f_i`` = Markov gain of the closed loop after task i−1, ``K^pre`` included).
 
     Torque charged to task i's cost: task 1 its own torque plus the whole pre-stabiliser torque; i ≥ 2 under
-    "noise" its own torque plus the pre-stabiliser's reaction to it (method.md §3.4), under "state" its own
-    torque only (as method.md §11). With preservation (default) each task's own terminal bound is
+    "noise" its own torque plus the pre-stabiliser's reaction to it (docs/method.md §3.4), under "state" its own
+    torque only (as docs/method.md §11). With preservation (default) each task's own terminal bound is
     ``margin·Σ^d`` and its own chance bound ``chance_margin·c_i`` (default: the same 0.95), while the
     higher tasks are re-imposed at ``Σ^d``, ``c_k`` on all their chance stages imposed so far (constraint
     generation also checks their other stages).

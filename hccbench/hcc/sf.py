@@ -1,4 +1,4 @@
-"""Per-stage covariance (state-feedback) HCC formulation, method.md section 11 (``hcc-sf``).
+"""Per-stage covariance (state-feedback) HCC formulation, docs/method.md section 11 (``hcc-sf``).
 
 Linear model along the reference (S-2): ``δx_{τ+1} = A_τ δx_τ + B_τ δu_τ + C w_τ``, ``w_τ ~ N(0, W)``,
 ``δx_0 ~ N(μ_δ0, Σ_0)``, ``Σ_0 = blkdiag(Σ_q0, 0)``. Task ``i`` owns the torque
@@ -31,7 +31,7 @@ by its KKT system; with the paper's targets (``μ^d = g(q^d_N)``, ``μ_δ0 = 0``
 feedforward of the executed policy is ``v_{i,τ} = ū_{i,τ} − K̃_{i,τ} m_τ``, so that the policy reads
 ``u_τ = u^d_τ + Σ_i Z_{i,τ}(v_{i,τ} + K̃_{i,τ} δx_τ)``.
 
-Conditioning (method.md §11): the covariance variables are scaled by the task's unconstrained LQR closed loop
+Conditioning (docs/method.md §11): the covariance variables are scaled by the task's unconstrained LQR closed loop
 (:func:`_scalings`), the objective by the largest entry of its cost vector; Clarabel runs without chordal
 decomposition and failures are retried with a stronger static regularisation; every returned point is checked
 independently and, decisively, by the exact propagation of its recovered gains (tolerance-size violations
@@ -39,7 +39,7 @@ trigger a re-solve at high accuracy, then a back-off); a necessary noise-floor c
 bounds before any solve (:func:`noise_floor_violation`); the gain ``K̃ = Ũ Σ^{-1}`` is recovered with an
 eigenvalue-truncated inverse (:func:`recover_gain`) where ``Σ_τ`` is ill-conditioned.
 
-Hierarchies (:class:`TaskSystem`): ``"state"`` (above, this formulation's own) and ``"noise"`` (method.md 3.3,
+Hierarchies (:class:`TaskSystem`): ``"state"`` (above, this formulation's own) and ``"noise"`` (docs/method.md 3.3,
 the history formulation's), the latter exactly, as state feedback on an augmented Markov state
 ``ξ = [e; ξ_{i−1}]`` that carries a copy of the higher tasks' closed loop (dimension ``2n·i`` for task ``i``).
 
@@ -73,7 +73,7 @@ if TYPE_CHECKING:
 _SQRT2 = float(np.sqrt(2.0))
 
 # Native settings per back-end name: the first attempt, then the retries tried in order when a solve is not
-# accepted (method.md §10, §11). Clarabel: the cones here are small and dense, so chordal decomposition has
+# accepted (docs/method.md §10, §11). Clarabel: the cones here are small and dense, so chordal decomposition has
 # nothing to gain and was measured to stall at "AlmostSolved" on the DIPC (30 iterations vs 27 to "Solved").
 # Settings given explicitly to the back-end instance always win.
 FIRST_SETTINGS: dict[str, dict[str, Any]] = {"clarabel": {"chordal_decomposition_enable": False}}
@@ -184,7 +184,7 @@ class TaskSystem:
       closed loop (a copy driven by the same noise, i.e. a function of the exogenous noise only) and
       ``e = δx − E_{i−1} ξ_{i−1}`` the deviation task ``i`` causes (``e_{τ+1} = A e + B Z ũ``, no noise,
       ``e_0 = 0``), so the higher torques ``H^f ξ_{i−1}`` do not react to task ``i``: this is the
-      noise-feedback definition of method.md 3.3 written as a Markov system (block-diagonal ``Ā``). State
+      noise-feedback definition of docs/method.md 3.3 written as a Markov system (block-diagonal ``Ā``). State
       feedback on this ``ξ`` is as expressive as causal history feedback: any causal policy's
       ``(Cov ξ, Cov(ũ, ξ), Cov ũ)`` is feasible for (S-14)/(S-15) with equality, and the SDP's gains achieve
       at most its value, so the SDP value is the history optimum.
@@ -304,7 +304,7 @@ def resolve_hierarchy(setting: str | None, stack_value: str | None, controller: 
     from hccbench.errors import UsageError
 
     h = setting if setting is not None else (stack_value or "auto")
-    if h == "auto":  # method.md 8.1: the per-stage formulation fixes higher levels as state feedback
+    if h == "auto":  # docs/method.md 8.1: the per-stage formulation fixes higher levels as state feedback
         h = "state"
     if h not in ("state", "noise"):
         raise UsageError(f"{controller}: hierarchy '{h}' is not one of auto, state, noise")
@@ -386,16 +386,16 @@ class SFTask:
 
 @dataclass(frozen=True)
 class SFOptions:
-    """Formulation options (defaults: method.md 8.1).
+    """Formulation options (defaults: docs/method.md 8.1).
 
     Attributes:
         chance: ``"lmax"`` (S-13, PSD cone of size d), ``"trace"`` (Markov, one row) or ``"off"``.
         chance_stages: Stages at which chance constraints are imposed (default 1..N−1).
         generation: Constraint generation for the chance stages instead of imposing all at once.
-        preserve: Re-impose the terminal and chance constraints of all higher tasks (method.md 3.5).
+        preserve: Re-impose the terminal and chance constraints of all higher tasks (docs/method.md 3.5).
         margin: Own terminal bound factor when preserving (``margin·Σ^d``); higher tasks at ``Σ^d``.
         chance_margin: Own chance bound factor when preserving (``chance_margin·c``; None: ``margin``);
-            higher tasks at ``c``. The reason of method.md 3.5 holds for chance bounds too: without it the
+            higher tasks at ``c``. The reason of docs/method.md 3.5 holds for chance bounds too: without it the
             preserved bound is active at the lower task's zero policy (measured on the DIPC, task 2: a
             solver-sensitive, nearly infeasible SDP). Same rule as the history formulation ``hcc``.
         recover_rtol: Relative eigenvalue cut of ``Σ_τ`` in the gain recovery (:func:`recover_gain`).
@@ -867,7 +867,7 @@ def assemble_task(
     torque_mean: np.ndarray | None = None,
     torque_kappa: float = 1.0,
 ) -> TaskSDP:
-    """Assemble the covariance SDP of task ``i`` (0-based) on its system ``sys`` (method.md §11).
+    """Assemble the covariance SDP of task ``i`` (0-based) on its system ``sys`` (docs/method.md §11).
 
     Args:
         model: Linear model.
@@ -1359,7 +1359,7 @@ def noise_floor_violation(
 
     ``Cov δx_τ ⪰ D`` for τ ≥ 1 whatever the policy (the last noise sample enters after the last input), so a
     terminal bound with ``S G_N D G_Nᵀ Sᵀ ⋠ bound`` or a chance bound with ``λ_max(Φ G_τ D G_τᵀ Φᵀ) > c`` makes
-    the SDP infeasible (method.md §4, E12). Returns a one-line message naming the task and stage, or "".
+    the SDP infeasible (docs/method.md §4, E12). Returns a one-line message naming the task and stage, or "".
     """
     N = model.N
     D = model.D
@@ -1671,8 +1671,8 @@ def solve_stack(
         tasks: Tasks in priority order.
         solver: SDP back-end.
         opts: Options (default :class:`SFOptions`).
-        hierarchy: ``"state"`` (higher policies fixed as state-feedback gains, method.md §11) or ``"noise"``
-            (fixed as noise feedback, method.md 3.3, through the augmented system of :class:`TaskSystem`).
+        hierarchy: ``"state"`` (higher policies fixed as state-feedback gains, docs/method.md §11) or ``"noise"``
+            (fixed as noise feedback, docs/method.md 3.3, through the augmented system of :class:`TaskSystem`).
         Kf0: Optional fixed (N, n, 2n) state-feedback gain acting before task 1 (default none).
         given: Policies ``{i: (K̃ list, v list)}`` to fix instead of solving (on task i's system ``ξ``), e.g.
             gains from another formulation.
@@ -1711,7 +1711,7 @@ def solve_stack(
     final = out[-1]
     assert final.Sigma is not None and final.mean is not None and final.sys is not None
     S_fin = final.sys.dx_cov(final.Sigma)
-    drift = {}  # how lower tasks changed the higher tasks' terminal covariance (method.md 3.5)
+    drift = {}  # how lower tasks changed the higher tasks' terminal covariance (docs/method.md 3.5)
     for i, r in enumerate(out):
         SG = model.G[i][N, : tasks[i].n_pos]
         assert r.Sigma is not None and r.sys is not None

@@ -19,7 +19,7 @@ only *reported* (:func:`prob_within`); where ``|μ| ≫ σ`` (the limit active o
 
 Levels. The constraint is charged to every level on the *total* torque of the levels solved so far (the higher
 ones fixed), so that level ``i`` keeps (preserves) what the levels above it met. To keep the zero policy of a
-lower level strictly inside what the level above left (method.md 3.5, the same reason as the 0.95 margin of
+lower level strictly inside what the level above left (docs/method.md 3.5, the same reason as the 0.95 margin of
 the terminal and chance bounds), level ``i`` of ``m`` (0-based) imposes only the fraction
 ``κ_i = margin^{m−1−i}`` of the stochastic room: ``z σ ≤ κ_i (u_max − |μ|)``; the last level uses ``κ = 1``,
 i.e. (T-1) exactly, and so does every level without preservation.

@@ -1,6 +1,6 @@
 """The paper's double inverted pendulum on a cart (DIPC), built from a URDF and loaded with Pinocchio.
 
-Conventions (method.md section 8): ``q = [x_cart, θ1, θ2]``, θ1 from the upward vertical (positive toward
+Conventions (docs/method.md section 8): ``q = [x_cart, θ1, θ2]``, θ1 from the upward vertical (positive toward
 +x, a rotation about +y), θ2 relative to link 1. End effector
 ``(x + l1 sin θ1 + l2 sin(θ1+θ2), l1 cos θ1 + l2 cos(θ1+θ2))`` in the x-z plane, height from the pivot.
 """

@@ -14,15 +14,15 @@ default    1e-8          1e-8      (Clarabel's own defaults)
 high       1e-10         1e-10
 =========  ============  ========
 
-**Retry ladder** (method.md sections 10-11, and measured on the HCC SDPs). When an attempt ends in
+**Retry ladder** (docs/method.md sections 10-11, and measured on the HCC SDPs). When an attempt ends in
 ``NumericalError`` or ``InsufficientProgress`` the problem is solved again with, in order (each step on its own,
 skipping settings the caller chose):
 
 1. ``equilibrate_enable = False``: Clarabel's equilibration failed on the preserve-constrained task-2 HCC SDP
    of the paper scenario with chance constraints (NumericalError / InsufficientProgress); without it every
    captured instance solved in 0.1-10 s;
-2. ``equilibrate_enable = False`` with ``static_regularization_constant = 1e-7`` (default 1e-8; method.md §11);
-3. ``chordal_decomposition_enable = False`` (only with a PSD cone): method.md §10's remedy, which works but
+2. ``equilibrate_enable = False`` with ``static_regularization_constant = 1e-7`` (default 1e-8; docs/method.md §11);
+3. ``chordal_decomposition_enable = False`` (only with a PSD cone): docs/method.md §10's remedy, which works but
    needed more than 7 GB on the N = 30 chance-constrained task 2, hence last.
 
 The best attempt is returned (ranked optimal > inaccurate > limit > error); iterations and solve times are

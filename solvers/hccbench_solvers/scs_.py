@@ -25,7 +25,7 @@ high       1e-8             1e-9
 =========  ===============  ==========
 
 The default is two orders tighter than SCS's own because SCS at 1e-5 returned "solved" points that violate
-the HCC LMIs (method.md section 11); hccbench verifies every point anyway, with :attr:`SCSBackend.verify_tol`
+the HCC LMIs (docs/method.md section 11); hccbench verifies every point anyway, with :attr:`SCSBackend.verify_tol`
 (10 × eps, at least 1e-6: SCS's residuals are relative, so at eps 1e-6 the LMIs of a 40×40 max-cut
 SDP come back with min eigenvalue −1.3e-6). ``time_limit`` maps to
 ``time_limit_secs`` (SCS's clock covers the solve phase only, not the factorisation).

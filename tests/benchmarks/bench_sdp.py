@@ -10,8 +10,8 @@ counted). ``extra_info`` separates the model build (linearisation, lifting), the
 back-end's own set-up, i.e. everything that is not the solve) and the solve, from the controller's
 ``Policy.info`` of the last round.
 
-Formulations: ``hcc`` (history feedback, method.md 3, its own noise hierarchy), ``hcc-sf`` (method.md 11 as
-an SDP, state hierarchy) and ``hcc-fast`` (the same method.md 11 problem by the Riccati dual method, the
+Formulations: ``hcc`` (history feedback, docs/method.md 3, its own noise hierarchy), ``hcc-sf`` (docs/method.md 11 as
+an SDP, state hierarchy) and ``hcc-fast`` (the same docs/method.md 11 problem by the Riccati dual method, the
 default elsewhere than the paper suite). Cases that would take more than a few minutes or are known to fail
 are skipped with the measured reason (:data:`SKIPPED`), which the summary lists.
 """
