@@ -183,11 +183,11 @@ def _c(name: str, solvers: Sequence[str] = (), **settings: Any) -> ControllerSpe
 
 # -- the suites ----------------------------------------------------------------------------------------------
 # default: a cross-section that finishes in minutes on 2 cores. The HCC formulation of every suite but `paper` is
-# `hcc-fast` (docs/method.md 8.1 "the fastest at equal cost", named explicitly): the docs/method.md 11 problem
-# solved by the Riccati dual method, the same optimum as the `hcc-sf` SDP and 5-300x faster
-# (reports/benchmarks/README.md: DIPC N = 30 about 0.4 s vs 0.5-1 s, Panda N = 30 about 0.2 s vs 45-100 s,
-# where the SDP's last level also failed). The DIPC keeps the paper's history-feedback `hcc` (N = 10: it grows as O(N²) variables, docs/method.md 10)
-# because the cs-weighted ablation is measured against it.
+# `hcc-fast` (docs/method.md 8.1 "the fastest at equal cost", named explicitly): the docs/method.md 11 problem solved
+# by the Riccati dual method, the same optimum as the `hcc-sf` SDP and 5-300x faster (reports/benchmarks/README.md:
+# DIPC N = 30 about 0.4 s vs 0.5-1 s, Panda N = 30 about 0.2 s vs 45-100 s, where the SDP's last level also failed).
+# The DIPC keeps the paper's history-feedback `hcc` (N = 10: it grows as O(N²) variables, docs/method.md 10) because
+# the cs-weighted ablation is measured against it.
 _DEFAULT_BASELINES = (_c("osc"), _c("hqp"))
 _DEFAULT_STACKS: tuple[SuiteEntry, ...] = (
     SuiteEntry(
