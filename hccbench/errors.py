@@ -9,6 +9,13 @@ from __future__ import annotations
 import difflib
 from collections.abc import Sequence
 
+# Exit codes of the ``hccbench`` command (documented in the README's Usage section).
+EXIT_OK = 0
+EXIT_ERROR = 1  # an error that is not the user's (a plugin that fails to load, a report that cannot be written)
+EXIT_USAGE = 2  # bad input: one line on stderr naming the bad value and the valid ones
+EXIT_FAILED_CELLS = 3  # the run finished but some cells failed (their statuses are in the store and the report)
+EXIT_INTERRUPTED = 130  # Ctrl-C or SIGTERM; completed cells are kept
+
 
 class HccbenchError(Exception):
     """Root of all hccbench errors."""
@@ -25,11 +32,13 @@ class UnknownPluginError(UsageError, KeyError):
         kind: Registry kind (``"robots"``, ``"tasks"``, ``"controllers"``, ``"solvers"``).
         name: The unknown name.
         available: The registered names.
+        close: The closest registered name ("" if none is close).
     """
 
     def __init__(self, kind: str, name: str, available: Sequence[str]):
         self.kind, self.name, self.available = kind, name, sorted(available)
         close = difflib.get_close_matches(name, self.available, n=1)
+        self.close = close[0] if close else ""  # the closest registered name, "" if none is close
         hint = f" Did you mean '{close[0]}'?" if close else ""
         singular = kind[:-1] if kind.endswith("s") else kind
         msg = (

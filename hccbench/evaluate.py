@@ -23,10 +23,10 @@ import numpy as np
 
 from hccbench import registry
 from hccbench.controller import Policy
+from hccbench.labels import NOISE_FREE_LABEL, REFERENCE_CONTROLLER, cell_label
 from hccbench.results import ControllerRun
 from hccbench.scenario import Scenario, build_scenario
 from hccbench.sim import Rollouts, rollout
-from hccbench.suites import NOISE_FREE_LABEL, REFERENCE_CONTROLLER
 from hccbench.taskfile import TaskStack
 
 
@@ -215,8 +215,6 @@ def evaluate(
             reqs.append(r)
         else:
             name, solver, settings = r
-            from hccbench.suites import cell_label
-
             reqs.append(RunRequest(cell_label(name, solver or "", settings), name, solver or "", dict(settings)))
     reqs = [r for r in reqs if not r.reference]
     if not any(r.label == REFERENCE_CONTROLLER for r in reqs):

@@ -1,7 +1,10 @@
 """The sweep harness behind ``hccbench run``: suites → jobs → isolated workers → the store → the report.
 
 **Jobs.** A suite expands into comparisons (:mod:`hccbench.suites`). Cells already in the store with status
-``ok`` are skipped (``--rerun`` redoes them). Two kinds of job run on the workers:
+``ok`` are skipped (``--rerun`` redoes them); a cell's key covers its whole configuration, the versions of
+hccbench and of its SDP back-end, and the hashes of the code that computes it and of its task file
+(:mod:`hccbench.codehash`), so an edit of the code is never answered from the store. ``--dry-run`` lists the
+cells and which are done, and stops there (nothing is created or written). Two kinds of job run on the workers:
 
 - *prepare*: one per distinct SDP problem (stack configuration, SDP controller, back-end, settings; the
   seed plays no part): builds and solves the SDPs once and returns the pickled policy, which every comparison
@@ -21,21 +24,36 @@ metrics are bitwise identical across executors.
 
 **Writes.** Only the client process writes the store: one transaction per cell, as each comparison returns.
 Ctrl-C stops submitting, stops the workers, keeps everything already written and exits with 130; a
-``kill -9`` loses at most the comparisons in flight.
+``kill -9`` loses at most the comparisons in flight, and the next run marks the killed run ``interrupted`` (each
+``runs`` row records its process's pid, host and start token: a row still ``running`` whose process on this
+host is gone, or is another process with the same pid, is dead; rows of other hosts are left alone).
+
+**Exit codes** (:mod:`hccbench.errors`): 0 when every cell of the run is ``ok``; 3 when some failed (the count
+is printed; ``--allow-failures`` makes it 0: the failures are results, listed in the report); 2 for bad input
+(also an unreachable ``--scheduler``); 1 when the report could not be written; 130 on Ctrl-C.
 """
 
 from __future__ import annotations
 
 import argparse
+import importlib.util
 import os
 import pickle
 import signal
+import socket
 import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
+from hccbench import __version__, registry, suites
+from hccbench.codehash import HCCBENCH_DIST, CodeHasher
+from hccbench.conic import make_solver
+from hccbench.errors import EXIT_ERROR, EXIT_FAILED_CELLS, EXIT_OK, UsageError
+from hccbench.evaluate import RunRequest
+from hccbench.store import CellRecord, Store, canonical_json, config_key
+from hccbench.suites import CellPlan, ComparisonPlan
 from hccbench.workers import (
     STARTUP_TIMEOUT,
     CompareJob,
@@ -45,10 +63,6 @@ from hccbench.workers import (
     PrepareReply,
     WorkerPool,
 )
-
-if TYPE_CHECKING:
-    from hccbench.store import Store
-    from hccbench.suites import CellPlan, ComparisonPlan
 
 DEFAULT_TIME_LIMIT = 1800.0  # s per job (one comparison, or one shared SDP preparation)
 RECORD_THRESHOLD = 24  # recordings are on by default for sweeps of at most this many comparisons
@@ -70,10 +84,6 @@ class _Comparison:
 
 def _versions(plans: list[ComparisonPlan]) -> dict[str, str]:
     """Versions of the SDP back-ends used (``spec -> version``), checking that each is usable here."""
-    from hccbench import registry
-    from hccbench.conic import make_solver
-    from hccbench.errors import UsageError
-
     out: dict[str, str] = {}
     for p in plans:
         for c in p.cells:
@@ -93,9 +103,6 @@ def _check_controllers(plans: list[ComparisonPlan]) -> None:
     Raises:
         UsageError: A controller rejects its settings (the message names the setting and the valid ones).
     """
-    from hccbench import registry
-    from hccbench.store import canonical_json
-
     seen: set[tuple[str, str]] = set()
     for p in plans:
         for c in p.cells:
@@ -106,8 +113,28 @@ def _check_controllers(plans: list[ComparisonPlan]) -> None:
             registry.load("controllers", c.controller)(**c.settings)
 
 
-def _cell_config(p: ComparisonPlan, c: CellPlan, stack_cfg: dict[str, Any], versions: dict[str, str]) -> dict[str, Any]:
-    from hccbench import __version__
+def cell_code(hasher: CodeHasher, p: ComparisonPlan, c: CellPlan) -> dict[str, str]:
+    """The code and file hashes behind one cell: ``{distribution: source digest, ..., "task_file": digest}``.
+
+    The distributions are hccbench and those of the plugins the cell uses: its robot, its controller, its SDP
+    back-end and its task (when the task is a registered plugin; a task given by path is its file alone).
+    """
+    plugins = [("robots", p.stack.robot), ("controllers", c.controller)]
+    if c.solver:
+        plugins.append(("solvers", c.solver.partition(":")[0]))
+    if p.task and p.task in registry.names("tasks"):
+        plugins.append(("tasks", p.task))
+    code = {HCCBENCH_DIST: hasher.distribution(HCCBENCH_DIST)}
+    for kind, name in plugins:
+        dist, top = registry.code_source(kind, name)
+        code[dist] = hasher.distribution(dist, (top,))
+    code["task_file"] = hasher.file(p.stack.path)
+    return dict(sorted(code.items()))
+
+
+def _cell_config(
+    p: ComparisonPlan, c: CellPlan, stack_cfg: dict[str, Any], versions: dict[str, str], code: dict[str, str]
+) -> dict[str, Any]:
 
     return {
         "stack": stack_cfg,
@@ -118,11 +145,13 @@ def _cell_config(p: ComparisonPlan, c: CellPlan, stack_cfg: dict[str, Any], vers
         "samples": p.samples,
         "hccbench_version": __version__,
         "solver_version": versions.get(c.solver, ""),
+        "code": code,
     }
 
 
-def _prep_config(stack_cfg: dict[str, Any], c: CellPlan, versions: dict[str, str]) -> dict[str, Any]:
-    from hccbench import __version__
+def _prep_config(
+    stack_cfg: dict[str, Any], c: CellPlan, versions: dict[str, str], code: dict[str, str]
+) -> dict[str, Any]:
 
     return {
         "kind": "prepare",
@@ -132,39 +161,62 @@ def _prep_config(stack_cfg: dict[str, Any], c: CellPlan, versions: dict[str, str
         "settings": c.settings,
         "hccbench_version": __version__,
         "solver_version": versions.get(c.solver, ""),
+        "code": code,
     }
 
 
+@dataclass
+class CellKeys:
+    """Every key of one comparison: per cell label its key, configuration and (SDP cells) prepare key."""
+
+    comparison: str
+    cells: dict[str, str]
+    configs: dict[str, dict[str, Any]]
+    prepares: dict[str, str]
+
+
+def comparison_keys(p: ComparisonPlan, versions: dict[str, str], hasher: CodeHasher) -> CellKeys:
+    """The keys of one comparison's cells, their configurations and the prepare keys of its SDP cells."""
+    stack_cfg = p.stack.config()
+    keys = CellKeys("", {}, {}, {})
+    codes: dict[str, str] = {}
+    for c in p.cells:
+        code = cell_code(hasher, p, c)
+        codes.update(code)
+        cfg = _cell_config(p, c, stack_cfg, versions, code)
+        keys.cells[c.label], keys.configs[c.label] = config_key(cfg), cfg
+        if c.uses_sdp:
+            keys.prepares[c.label] = config_key(_prep_config(stack_cfg, c, versions, code))
+    keys.comparison = config_key(
+        {"stack": stack_cfg, "seed": p.seed, "samples": p.samples, "version": __version__, "code": codes}
+    )
+    return keys
+
+
 def plan_comparisons(
-    plans: list[ComparisonPlan], done: set[str], versions: dict[str, str]
+    plans: list[ComparisonPlan], done: set[str], versions: dict[str, str], hasher: CodeHasher | None = None
 ) -> tuple[list[_Comparison], int]:
     """Keys of every cell, and the comparisons that still have cells to run.
+
+    Args:
+        plans: The expanded comparisons.
+        done: Keys of the cells already in the store with status ``ok``.
+        versions: SDP back-end versions (:func:`_versions`).
+        hasher: Code hasher of this run (None: a new one).
 
     Returns:
         ``(comparisons with work, number of cells skipped because they are done)``.
     """
-    from hccbench.store import config_key
-
+    hasher = hasher or CodeHasher()
     out: list[_Comparison] = []
     skipped = 0
     for p in plans:
-        stack_cfg = p.stack.config()
-        keys, cfgs, preps, needed = {}, {}, {}, []
-        for c in p.cells:
-            cfg = _cell_config(p, c, stack_cfg, versions)
-            keys[c.label], cfgs[c.label] = config_key(cfg), cfg
-            if keys[c.label] in done:
-                skipped += 1
-                continue
-            needed.append(c)
-            if c.uses_sdp:
-                preps[c.label] = config_key(_prep_config(stack_cfg, c, versions))
-        if not needed:
-            continue
-        from hccbench import __version__
-
-        ckey = config_key({"stack": stack_cfg, "seed": p.seed, "samples": p.samples, "version": __version__})
-        out.append(_Comparison(p, ckey, needed, keys, cfgs, preps))
+        k = comparison_keys(p, versions, hasher)
+        needed = [c for c in p.cells if k.cells[c.label] not in done]
+        skipped += len(p.cells) - len(needed)
+        if needed:
+            preps = {c.label: k.prepares[c.label] for c in needed if c.uses_sdp}
+            out.append(_Comparison(p, k.comparison, needed, k.cells, k.configs, preps))
     return out, skipped
 
 
@@ -342,7 +394,6 @@ class Sweep:
         return all(k in self.prep for k in comp.prep_keys.values())
 
     def _compare_job(self, comp: _Comparison) -> CompareJob:
-        from hccbench.evaluate import RunRequest
 
         reqs = []
         for c in comp.needed:
@@ -375,8 +426,6 @@ class Sweep:
         return 0, 0, reasons
 
     def _on_compare(self, comp: _Comparison, reply: Any) -> tuple[int, int, list[str]]:
-        from hccbench import __version__
-        from hccbench.store import CellRecord
 
         p = comp.plan
         n_ok = n_fail = 0
@@ -540,9 +589,13 @@ def _progress_mode(args: argparse.Namespace) -> str:
     return "live"
 
 
-def _check_out_dir(out: Path) -> None:
-    from hccbench.errors import UsageError
+def _check_not_file(out: Path) -> None:
+    if out.exists() and not out.is_dir():
+        raise UsageError(f"--out '{out}' is a file, not a directory")
 
+
+def _check_out_dir(out: Path) -> None:
+    _check_not_file(out)
     try:
         out.mkdir(parents=True, exist_ok=True)
         probe = out / f".write-test-{os.getpid()}"
@@ -552,38 +605,141 @@ def _check_out_dir(out: Path) -> None:
         raise UsageError(f"output directory '{out}' is not writable: {exc.strerror or exc}") from exc
 
 
-def run_command(args: argparse.Namespace) -> int:
-    """``hccbench run``: expand the suite, skip done cells, run the rest, write the store and the report.
+# ===================================================================================== runs that died
+def _boot_id() -> str:
+    try:
+        return Path("/proc/sys/kernel/random/boot_id").read_text().strip()
+    except OSError:
+        return ""
 
-    Returns:
-        0 when the sweep completed (failed cells are results, listed in the report), 1 if the report
-        could not be written.
 
-    Raises:
-        UsageError: Unknown suite, empty cross product, unwritable output directory, unusable solver.
-        KeyboardInterrupt: Ctrl-C (after stopping the workers; completed cells are kept).
+def process_token(pid: int) -> str:
+    """An identity of a running process beyond its pid: boot id and start time (Linux ``/proc``), "" elsewhere.
+
+    Two processes with the same pid (a reused pid, or one after a reboot) have different tokens.
     """
-    from hccbench import suites
-    from hccbench.store import Store
+    try:
+        stat = Path(f"/proc/{pid}/stat").read_text()
+    except OSError:
+        return ""
+    fields = stat.rsplit(")", 1)[-1].split()
+    start = fields[19] if len(fields) > 19 else ""  # field 22 of proc(5): start time in clock ticks after boot
+    return f"{_boot_id()}:{start}" if start else ""
 
-    out = Path(args.out)
+
+def process_alive(pid: int, host: str, token: str) -> bool:
+    """Whether the process that owns a ``runs`` row may still be running.
+
+    True for another host (it cannot be checked from here) and for rows without an owner (stores written before
+    owners were recorded); False when no process has that pid on this host, or the process with that pid has
+    another start token (the pid was reused).
+    """
+    if pid <= 0 or host != socket.gethostname():
+        return True
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        pass  # a process of another user: it exists
+    return not token or process_token(pid) in ("", token)
+
+
+def mark_dead_runs(store: Store) -> list[str]:
+    """Mark every ``running`` run whose process is gone as ``interrupted``; one note per marked run."""
+    notes = []
+    for run_id, pid, host, token in store.running_runs():
+        if not process_alive(pid, host, token):
+            store.mark_interrupted(run_id)
+            notes.append(
+                f"run {run_id} (pid {pid}) was still marked running but its process is gone: now 'interrupted'"
+            )
+    return notes
+
+
+# ===================================================================================== the command
+def _plan(args: argparse.Namespace) -> tuple[str, list[ComparisonPlan], list[str], dict[str, str]]:
+    """The suite's name, its comparisons, the notes and the back-end versions (nothing is written)."""
     suite = suites.get_suite(args.suite or "default")
     notes: list[str] = []
     plans = suites.expand(suite, suites.Filters.from_args(args), notes)
     _check_controllers(plans)
-    _check_out_dir(out)
-    versions = _versions(plans)
+    return suite.name, plans, notes, _versions(plans)
+
+
+def dry_run(args: argparse.Namespace) -> list[str]:
+    """``hccbench run --dry-run``: the lines listing the cells a run would compute and those already done.
+
+    Nothing runs and nothing is created or written: the store is opened read-only (:meth:`Store.open_readonly`),
+    a missing output directory or store stays missing, and the SDP cache is only looked at.
+    """
+    out = Path(args.out)
+    _check_not_file(out)
+    name, plans, notes, versions = _plan(args)
+    store = Store.open_readonly(out)
+    try:
+        done = set() if store is None or args.rerun else store.done_keys()
+    finally:
+        if store is not None:
+            store.close()
+    hasher = CodeHasher()
+    lines: list[str] = []
+    todo = n_done = 0
+    preps: dict[str, bool] = {}
+    for p in plans:
+        k = comparison_keys(p, versions, hasher)
+        lines.append(f"{p.stack.name} N={p.stack.horizon} seed={p.seed} S={p.samples}")
+        for c in p.cells:
+            is_done = k.cells[c.label] in done
+            n_done += is_done
+            todo += not is_done
+            lines.append(f"  {'done' if is_done else 'to run':<6}  {c.label}")
+            if c.uses_sdp and not is_done:
+                key = k.prepares[c.label]
+                preps[key] = not args.rerun and (out / "cache" / f"prepare-{key}.pkl").is_file()
+    where = f"store {out / 'results.sqlite'}" if store is not None else f"no store at {out} yet"
+    head = [f"note: {n}" for n in notes]
+    head.append(
+        f"dry run of suite '{name}': {len(plans)} comparisons, {todo + n_done} cells: {todo} to run, {n_done} done"
+        f" ({where}); {len(preps)} SDP preparations to solve ({sum(preps.values())} of them cached); nothing runs"
+    )
+    return head + lines
+
+
+def run_command(args: argparse.Namespace) -> int:
+    """``hccbench run``: expand the suite, skip done cells, run the rest, write the store and the report.
+
+    Returns:
+        The exit code: 0 when every cell of the run is ok (or with ``--allow-failures``), 3 when some failed,
+        1 if the report could not be written.
+
+    Raises:
+        UsageError: Unknown suite, empty cross product, unwritable output directory, unusable solver, an
+            unreachable Dask scheduler.
+        KeyboardInterrupt: Ctrl-C (after stopping the workers; completed cells are kept).
+    """
+    from hccbench.report import environment
+
+    out = Path(args.out)
+    suite_name, plans, notes, versions = _plan(args)
     mode = _progress_mode(args)
     jobs = int(args.jobs or _cores())
     time_limit = float(args.time_limit or DEFAULT_TIME_LIMIT)
-    store = Store(out)
+    # a given scheduler is reached first: unreachable, it is bad input and nothing is created or written
+    executor = WorkerPool(args.executor, jobs, args.scheduler) if args.scheduler else None
     try:
+        _check_out_dir(out)
+        store = Store(out)
+    except BaseException:
+        if executor is not None:
+            executor.stop()
+        raise
+    try:
+        notes += mark_dead_runs(store)
         done = set() if args.rerun else store.done_keys()
-        comps, skipped = plan_comparisons(plans, done, versions)
+        comps, skipped = plan_comparisons(plans, done, versions, CodeHasher())
         record = args.record if args.record is not None else len(plans) <= RECORD_THRESHOLD
         if record:
-            import importlib.util
-
             have = importlib.util.find_spec("hccbench.recording") is not None
             if not have:
                 if args.record:
@@ -591,10 +747,8 @@ def run_command(args: argparse.Namespace) -> int:
                 record = False
         if record:
             _assign_recordings(comps, out.resolve())
-        from hccbench.report import environment
-
         settings = {
-            "suite": suite.name,
+            "suite": suite_name,
             "time_limit": time_limit,
             "sdp_time_limit": args.sdp_time_limit,
             "accuracy": args.accuracy,
@@ -603,9 +757,14 @@ def run_command(args: argparse.Namespace) -> int:
             "jobs": jobs,
             "record": bool(record),
             "rerun": bool(args.rerun),
+            "set": list(getattr(args, "set", None) or []),
             "plan": suites.describe(plans),
         }
-        run_id = store.begin_run(sys.argv, settings, environment(sorted(versions)))
+        if comps and executor is None:
+            executor = WorkerPool(args.executor, jobs, args.scheduler)
+        run_id = store.begin_run(
+            sys.argv, settings, environment(sorted(versions)), (os.getpid(), socket.gethostname(), _own_token())
+        )
         total = sum(len(c.needed) for c in comps)
         progress = _Progress(mode, total, skipped, out)
         for n in notes:
@@ -621,12 +780,10 @@ def run_command(args: argparse.Namespace) -> int:
             progress=progress,
         )
         status = "error"
-        executor = None
         old_term = signal.getsignal(signal.SIGTERM)
         try:
             signal.signal(signal.SIGTERM, _raise_interrupt)
-            if comps:
-                executor = WorkerPool(args.executor, jobs, args.scheduler)
+            if executor is not None and comps:
                 sweep.run(executor)
             status = "completed"
         except KeyboardInterrupt:
@@ -636,6 +793,7 @@ def run_command(args: argparse.Namespace) -> int:
             progress.stop()
             if executor is not None:
                 executor.stop()
+                executor = None
             signal.signal(signal.SIGTERM, old_term)
             store.end_run(run_id, status)
         wall = time.monotonic() - progress.t0
@@ -646,19 +804,38 @@ def run_command(args: argparse.Namespace) -> int:
                 file=sys.stderr,
             )
     finally:
+        if executor is not None:
+            executor.stop()
         store.close()
+    code = _failed_cells_code(sweep.written_failed, bool(getattr(args, "allow_failures", False)))
     if not getattr(args, "report", True):
-        return 0
+        return code
     try:
         from hccbench.report import write_report
 
         path = write_report(out)
     except Exception as exc:  # noqa: BLE001 - the results are safe in the store; say why the report is missing
         print(f"hccbench: error: report not written: {type(exc).__name__}: {exc}", file=sys.stderr)
-        return 1
+        return EXIT_ERROR
     if mode != "quiet":
         print(f"hccbench: report {path}", file=sys.stderr)
-    return 0
+    return code
+
+
+def _failed_cells_code(failed: int, allowed: bool) -> int:
+    """Exit code for a finished run with ``failed`` failed cells (the count is printed when it is not 0)."""
+    if not failed or allowed:
+        return EXIT_OK
+    print(
+        f"hccbench: error: {failed} cell{'s' if failed != 1 else ''} failed (statuses and reasons in the store and"
+        f" the report; --allow-failures exits 0)",
+        file=sys.stderr,
+    )
+    return EXIT_FAILED_CELLS
+
+
+def _own_token() -> str:
+    return process_token(os.getpid())
 
 
 def _cores() -> int:

@@ -1,6 +1,7 @@
-"""Entry-point registries of robots, tasks, controllers and SDP back-ends.
+"""Entry-point registries of robots, tasks, controllers, SDP back-ends and suites.
 
-Four groups: ``hccbench.robots``, ``hccbench.tasks``, ``hccbench.controllers`` and ``hccbench.solvers``.
+Five groups: ``hccbench.robots``, ``hccbench.tasks``, ``hccbench.controllers``, ``hccbench.solvers`` and
+``hccbench.suites`` (zero-argument factories of :class:`hccbench.suites.Suite`).
 Names are read from distribution metadata without importing anything; only the plugin that is chosen is
 imported (:func:`load`). Built-in plugins are found through exactly the same mechanism as third-party
 ones, so every test run exercises discovery.
@@ -10,6 +11,10 @@ A plugin object may declare:
 - ``description: str`` (one line shown by ``hccbench list``);
 - ``required_modules: tuple[str, ...]`` (checked with :func:`importlib.util.find_spec`, no import);
 - ``availability() -> tuple[bool, str]`` (extra checks, e.g. a licence file).
+
+Controllers say whether they use the SDP back-end they are given (:func:`backend_use`): ``uses_sdp = True``
+means they solve with it (``--solver`` multiplies them), unless they also declare ``sdp_backend = "fallback"``
+(they solve without it and call it only when their own method fails, e.g. ``hcc-fast``).
 """
 
 from __future__ import annotations
@@ -21,7 +26,10 @@ from typing import Any
 
 from hccbench.errors import PluginLoadError, UnknownPluginError, UsageError
 
-KINDS: tuple[str, ...] = ("robots", "tasks", "controllers", "solvers")
+KINDS: tuple[str, ...] = ("robots", "tasks", "controllers", "solvers", "suites")
+BACKEND_REQUIRED = "required"  # the controller solves with the SDP back-end (--solver multiplies it)
+BACKEND_FALLBACK = "fallback"  # it calls the back-end only when its own method fails (--solver leaves it alone)
+BACKEND_NONE = "none"  # it uses no SDP back-end
 
 
 def _group(kind: str) -> str:
@@ -61,6 +69,16 @@ def distribution(kind: str, name: str) -> str:
     """Name of the distribution that registers a plugin."""
     ep = _entry_point(kind, name)
     return ep.dist.name if ep.dist is not None else "?"
+
+
+def code_source(kind: str, name: str) -> tuple[str, str]:
+    """Where a plugin's code comes from, without importing it: ``(distribution name, top-level module)``.
+
+    The top-level module is that of the entry point's ``module:attr`` (e.g. ``hccbench_robots``); the
+    distribution's own list of top-level names, when it has one, is read by :mod:`hccbench.codehash`.
+    """
+    ep = _entry_point(kind, name)
+    return (ep.dist.name if ep.dist is not None else "?"), ep.module.partition(".")[0]
 
 
 def _entry_point(kind: str, name: str) -> EntryPoint:
@@ -139,6 +157,17 @@ def availability(obj: Any) -> tuple[bool, str]:
     return True, ""
 
 
+def backend_use(obj: Any) -> str:
+    """How a loaded controller uses the SDP back-end: :data:`BACKEND_REQUIRED`, ``_FALLBACK`` or ``_NONE``.
+
+    ``uses_sdp`` (the harness shares and caches the preparation of these) and, for controllers that call the
+    back-end only when their own method fails, ``sdp_backend = "fallback"``.
+    """
+    if not getattr(obj, "uses_sdp", False):
+        return BACKEND_NONE
+    return BACKEND_FALLBACK if getattr(obj, "sdp_backend", None) == BACKEND_FALLBACK else BACKEND_REQUIRED
+
+
 @dataclass(frozen=True)
 class PluginInfo:
     """One row of ``hccbench list``.
@@ -151,6 +180,7 @@ class PluginInfo:
         description: One-line description (empty if the plugin failed to load).
         usable: Whether it can run here.
         reason: Why not, when unusable.
+        sdp_backend: Controllers only: :func:`backend_use` (empty for other kinds and unloadable plugins).
     """
 
     name: str
@@ -160,6 +190,7 @@ class PluginInfo:
     description: str
     usable: bool
     reason: str
+    sdp_backend: str = ""
 
     def as_dict(self) -> dict[str, Any]:
         """JSON-ready dict (``reason`` only when unusable)."""
@@ -171,6 +202,8 @@ class PluginInfo:
             "distribution": self.distribution,
             "entry_point": self.value,
         }
+        if self.sdp_backend:
+            d["sdp_backend"] = self.sdp_backend
         if not self.usable:
             d["reason"] = self.reason
         return d
@@ -205,5 +238,6 @@ def info(kind: str) -> list[PluginInfo]:
             rows.append(PluginInfo(name, kind, dist, ep.value, "", False, f"import failed: {exc.reason}"))
             continue
         usable, reason = availability(obj)
-        rows.append(PluginInfo(name, kind, dist, ep.value, _describe(obj), usable, reason))
+        use = backend_use(obj) if kind == "controllers" else ""
+        rows.append(PluginInfo(name, kind, dist, ep.value, _describe(obj), usable, reason, use))
     return rows

@@ -11,7 +11,13 @@ Design (lessons from qpbenchmark's resumable results and benchopt's cache bugs, 
   leaves the database consistent and loses at most the cells that were not yet committed;
 - only ``status = 'ok'`` counts as done: failed cells are stored with their status and error, and run again
   next time (benchopt #584: never cache a crash as a result);
-- ``attempts`` counts how often a cell was written (1 after a clean sweep; resume tests check it).
+- ``attempts`` counts how often a cell was written (1 after a clean sweep; resume tests check it);
+- the configuration in the key includes the hashes of the code that computes the cell and of its task file
+  (:mod:`hccbench.codehash`): after an edit of hccbench or of a plugin the cell runs again;
+- each ``runs`` row records the pid, host and a start token of the process that runs it (:meth:`Store.begin_run`),
+  so that the next run can tell a ``running`` row whose process died (``kill -9``, a power cut) from one that is
+  still running, and mark it ``interrupted`` (:meth:`Store.running_runs`, :meth:`Store.mark_interrupted`);
+- :meth:`Store.open_readonly` reads a store without writing a byte (``hccbench run --dry-run``).
 
 Tables: ``cells``, ``metrics(cell_key, name, value)``, ``samples(cell_key, task, rows, cols, data)`` (terminal task
 positions of every Monte-Carlo run, float64 little-endian, for the report's scatter plots), ``runs`` (one row per
@@ -20,7 +26,6 @@ positions of every Monte-Carlo run, float64 little-endian, for the report's scat
 
 from __future__ import annotations
 
-import argparse
 import csv
 import hashlib
 import json
@@ -73,6 +78,8 @@ CELL_COLUMNS: tuple[tuple[str, str], ...] = (
     ("run_id", "INTEGER"),
 )
 CELL_FIELDS: tuple[str, ...] = tuple(c for c, _ in CELL_COLUMNS)
+# Columns of ``runs`` that identify the process running it (added to older stores on open).
+RUN_OWNER_COLUMNS: tuple[tuple[str, str], ...] = (("pid", "INTEGER"), ("host", "TEXT"), ("proc_token", "TEXT"))
 
 _DDL = [
     "CREATE TABLE IF NOT EXISTS meta (key TEXT PRIMARY KEY, value TEXT)",
@@ -82,7 +89,8 @@ _DDL = [
     "CREATE TABLE IF NOT EXISTS samples (cell_key TEXT NOT NULL, task TEXT NOT NULL, rows INTEGER,"
     " cols INTEGER, data BLOB, PRIMARY KEY (cell_key, task))",
     "CREATE TABLE IF NOT EXISTS runs (run_id INTEGER PRIMARY KEY AUTOINCREMENT, started_at REAL,"
-    " finished_at REAL, status TEXT, argv_json TEXT, settings_json TEXT, environment_json TEXT)",
+    " finished_at REAL, status TEXT, argv_json TEXT, settings_json TEXT, environment_json TEXT,"
+    " pid INTEGER, host TEXT, proc_token TEXT)",
     "CREATE INDEX IF NOT EXISTS cells_status ON cells (status)",
     "CREATE INDEX IF NOT EXISTS metrics_name ON metrics (name)",
 ]
@@ -200,13 +208,30 @@ class Store:
     Args:
         directory: Output directory (created if missing).
         create: Create the database if it does not exist (else :class:`UsageError`).
+        readonly: Read without writing a byte (see :meth:`open_readonly`); the write methods then fail.
+
+    Raises:
+        UsageError: ``directory`` is an existing file, there is no store and ``create`` is false, or the store has
+            another schema version.
     """
 
-    def __init__(self, directory: str | os.PathLike[str], create: bool = True):
+    def __init__(self, directory: str | os.PathLike[str], create: bool = True, *, readonly: bool = False):
         self.directory = Path(directory)
         self.path = self.directory / DB_NAME
+        if self.directory.exists() and not self.directory.is_dir():
+            raise UsageError(f"'{directory}' is a file, not a directory")
         if not self.path.exists() and not create:
             raise UsageError(f"no results store at '{self.path}' (run `hccbench run --out {directory}` first)")
+        self.readonly = readonly
+        if readonly:
+            # immutable=1 (no lock, no -wal/-shm files) unless a -wal file holds commits not yet checkpointed
+            # (a run in progress or killed): then mode=ro reads them, through the -wal/-shm files that exist.
+            wal = self.path.with_name(self.path.name + "-wal").exists()
+            uri = self.path.resolve().as_uri() + ("?mode=ro" if wal else "?immutable=1")
+            self.conn = sqlite3.connect(uri, uri=True, isolation_level=None, timeout=60.0)
+            self.conn.row_factory = sqlite3.Row
+            self._check_schema()
+            return
         if create:
             self.directory.mkdir(parents=True, exist_ok=True)
         # Autocommit mode: transactions are explicit (BEGIN IMMEDIATE ... COMMIT), one per cell.
@@ -217,38 +242,81 @@ class Store:
         self.conn.execute("PRAGMA foreign_keys=ON")
         self._init_schema()
 
+    @classmethod
+    def open_readonly(cls, directory: str | os.PathLike[str]) -> Store | None:
+        """The store of ``directory`` opened read-only (nothing is created or written), None if there is none.
+
+        Raises:
+            UsageError: ``directory`` is a file, or the store has another schema version.
+        """
+        d = Path(directory)
+        if d.exists() and not d.is_dir():
+            raise UsageError(f"'{directory}' is a file, not a directory")
+        if not (d / DB_NAME).is_file():
+            return None
+        return cls(d, create=False, readonly=True)
+
+    def _check_schema(self) -> None:
+        row = self.conn.execute("SELECT value FROM meta WHERE key='schema_version'").fetchone()
+        if row is not None and int(row[0]) != SCHEMA_VERSION:
+            raise UsageError(
+                f"'{self.path}' has store schema {row[0]}, this hccbench writes schema {SCHEMA_VERSION}; "
+                "use a new --out directory"
+            )
+
     def _init_schema(self) -> None:
         self.conn.execute("BEGIN IMMEDIATE")
         try:
             for stmt in _DDL:
                 self.conn.execute(stmt)
+            have = {r[1] for r in self.conn.execute("PRAGMA table_info(runs)")}
+            for col, typ in RUN_OWNER_COLUMNS:  # stores written before these columns existed
+                if col not in have:
+                    self.conn.execute(f"ALTER TABLE runs ADD COLUMN {col} {typ}")
             cur = self.conn.execute("SELECT value FROM meta WHERE key='schema_version'")
-            row = cur.fetchone()
-            if row is None:
+            if cur.fetchone() is None:
                 self.conn.execute("INSERT INTO meta VALUES ('schema_version', ?)", (str(SCHEMA_VERSION),))
-            elif int(row[0]) != SCHEMA_VERSION:
-                raise UsageError(
-                    f"'{self.path}' has store schema {row[0]}, this hccbench writes schema {SCHEMA_VERSION}; "
-                    "use a new --out directory"
-                )
+            self._check_schema()
             self.conn.execute("COMMIT")
         except BaseException:
             self.conn.execute("ROLLBACK")
             raise
 
     # -- writing ---------------------------------------------------------------------------------------
-    def begin_run(self, argv: list[str], settings: Mapping[str, Any], environment: Mapping[str, Any]) -> int:
-        """Record one ``hccbench run`` invocation; returns its ``run_id``."""
+    def begin_run(
+        self,
+        argv: list[str],
+        settings: Mapping[str, Any],
+        environment: Mapping[str, Any],
+        owner: tuple[int, str, str] = (0, "", ""),
+    ) -> int:
+        """Record one ``hccbench run`` invocation; returns its ``run_id``.
+
+        Args:
+            argv: The command line.
+            settings: The run's settings (JSON-ready).
+            environment: Versions and machine (JSON-ready).
+            owner: ``(pid, host, start token)`` of the process running it (see :meth:`running_runs`).
+        """
         cur = self.conn.execute(
-            "INSERT INTO runs (started_at, status, argv_json, settings_json, environment_json)"
-            " VALUES (?, 'running', ?, ?, ?)",
-            (time.time(), canonical_json(argv), canonical_json(settings), canonical_json(environment)),
+            "INSERT INTO runs (started_at, status, argv_json, settings_json, environment_json, pid, host, proc_token)"
+            " VALUES (?, 'running', ?, ?, ?, ?, ?, ?)",
+            (time.time(), canonical_json(argv), canonical_json(settings), canonical_json(environment), *owner),
         )
         return int(cur.lastrowid or 0)
 
     def end_run(self, run_id: int, status: str) -> None:
         """Mark an invocation finished (``completed``, ``interrupted``, ``error``)."""
         self.conn.execute("UPDATE runs SET finished_at=?, status=? WHERE run_id=?", (time.time(), status, run_id))
+
+    def running_runs(self) -> list[tuple[int, int, str, str]]:
+        """``(run_id, pid, host, start token)`` of every run still marked ``running``."""
+        q = "SELECT run_id, pid, host, proc_token FROM runs WHERE status='running' ORDER BY run_id"
+        return [(int(r[0]), int(r[1] or 0), str(r[2] or ""), str(r[3] or "")) for r in self.conn.execute(q)]
+
+    def mark_interrupted(self, run_id: int) -> None:
+        """Mark a ``running`` run whose process is gone as ``interrupted`` (its ``finished_at`` stays unknown)."""
+        self.conn.execute("UPDATE runs SET status='interrupted' WHERE run_id=? AND status='running'", (run_id,))
 
     def write_cell(self, rec: CellRecord, run_id: int | None = None) -> None:
         """Insert or replace one cell, its metrics and its terminal samples in ONE transaction.
@@ -401,23 +469,26 @@ def export(directory: str | os.PathLike[str], fmt: str = "csv", output: str | No
         The written path.
 
     Raises:
-        UsageError: No store in the directory, or an unknown format.
+        UsageError: No store in the directory, an unknown format, or an output path that cannot be written.
     """
     if fmt not in ("csv", "parquet"):
         raise UsageError(f"unknown export format '{fmt}' (valid: csv, parquet)")
     with Store(directory, create=False) as store:
         cols, rows = wide_table(store)
     out = Path(output) if output else Path(directory) / f"results.{fmt}"
-    if fmt == "csv":
-        with open(out, "w", newline="", encoding="utf-8") as fh:
-            w = csv.DictWriter(fh, fieldnames=cols)
-            w.writeheader()
-            w.writerows(rows)
-    else:
-        import pyarrow as pa
-        import pyarrow.parquet as pq
+    try:
+        if fmt == "csv":
+            with open(out, "w", newline="", encoding="utf-8") as fh:
+                w = csv.DictWriter(fh, fieldnames=cols)
+                w.writeheader()
+                w.writerows(rows)
+        else:
+            import pyarrow as pa
+            import pyarrow.parquet as pq
 
-        pq.write_table(pa.Table.from_pylist(rows, schema=_arrow_schema(cols)), out)
+            pq.write_table(pa.Table.from_pylist(rows, schema=_arrow_schema(cols)), out)
+    except OSError as exc:
+        raise UsageError(f"cannot write the export to '{out}': {exc.strerror or exc}") from exc
     return out
 
 
@@ -435,10 +506,3 @@ def _arrow_schema(cols: Iterable[str]) -> Any:
         else:
             fields.append(pa.field(c, pa.string()))
     return pa.schema(fields)
-
-
-def export_command(args: argparse.Namespace) -> int:
-    """``hccbench export DIR --format csv|parquet [--output FILE]``."""
-    out = export(args.dir, args.format, getattr(args, "output", None))
-    print(out)
-    return 0

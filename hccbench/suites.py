@@ -1,9 +1,20 @@
 """Named suites of comparisons, and their expansion (with the CLI filters) into cells.
 
-A *suite* is a list of :class:`SuiteEntry` (a task stack with overrides: horizon, samples, seeds, HCC options)
-that each names its controllers explicitly (:class:`ControllerSpec`: name, settings, SDP back-ends). Expanding
-a suite gives *comparisons* (:class:`ComparisonPlan`: one stack, one seed, one sample size, every controller
-sharing one noise bank) made of *cells* (:class:`CellPlan`: one controller, one back-end, one settings dict).
+A *suite* is a list of :class:`SuiteEntry` (a task stack with overrides: samples, seeds, HCC options, and only
+where the suite is about horizons, a horizon) that each names its controllers explicitly (:class:`ControllerSpec`:
+name, settings, SDP back-ends). Expanding a suite gives *comparisons* (:class:`ComparisonPlan`: one stack, one
+seed, one sample size, every controller sharing one noise bank) made of *cells* (:class:`CellPlan`: one
+controller, one back-end, one settings dict).
+
+Suites are registered like every other plugin, in the entry-point group ``hccbench.suites`` (``name =
+"module:factory"``, the factory returns a :class:`Suite`): the built-in ones below and the studies' suites (e.g.
+``scaling`` from :mod:`hccbench.scaling`), so this module never imports a study and a study imports this one.
+
+**One name, one experiment.** A task runs at the horizon in its file whether it is named (``--task
+panda_reach``) or given by path (``--task tasks/panda_reach.toml``: a path to the file of a task the suite
+contains selects that entry). Only ``--horizon N`` and suites whose subject is the horizon (``scaling``) change
+it, and every such override is printed (a note) and stored (the stack's configuration and
+:attr:`ComparisonPlan.file_horizon`).
 
 CLI filters (:class:`Filters`) narrow or override a suite:
 
@@ -11,35 +22,57 @@ CLI filters (:class:`Filters`) narrow or override a suite:
   registered name or a TOML path) is added with the suite's default controllers;
 - ``--controller`` replaces each entry's controller list (keeping the entry's settings of the controllers
   it already had);
-- ``--solver`` replaces the back-end list of the controllers with ``uses_sdp`` only;
+- ``--solver`` replaces the back-end list of the controllers that solve with the back-end
+  (:func:`hccbench.registry.backend_use` ``"required"``); it never multiplies a controller that uses it only as
+  a fallback (``hcc-fast``: its result does not depend on the back-end unless the fallback runs, so the copies
+  would be identical results ranked by time) nor one without a back-end;
+- ``--set CONTROLLER.KEY=VALUE`` sets a declared setting of that controller (:mod:`hccbench.overrides`);
 - ``--seed``/``--seeds``, ``--samples``, ``--horizon`` replace those of every entry;
-- ``--execution`` overrides the stack's HCC execution mode, ``--hqp-solver`` the HQP QP solver,
-  ``--sdp-time-limit``/``--accuracy`` the SDP settings of every SDP controller.
+- ``--execution`` overrides the stack's HCC execution mode, ``--hqp-solver`` the QP solver of the controllers
+  that declare one, ``--sdp-time-limit``/``--accuracy`` the SDP settings of every SDP controller.
 
 An empty result is a :class:`~hccbench.errors.UsageError` naming what matched nothing.
 
-Adding a stack to a suite is one line in :data:`_DEFAULT_STACKS` (or the suite's entry list).
+Adding a stack to a suite is one line in :data:`DEFAULT_STACKS` (or the suite's entry list).
 """
 
 from __future__ import annotations
 
+import os
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from typing import Any
 
 from hccbench import registry
-from hccbench.errors import UsageError
+from hccbench.errors import UnknownPluginError, UsageError
+from hccbench.labels import NOISE_FREE_LABEL, REFERENCE_CONTROLLER, cell_label
+from hccbench.overrides import check_used, declared_settings, parse_set
 from hccbench.taskfile import TaskStack, resolve_task
 
+__all__ = [  # the labels are re-exported: studies build their cells with them
+    "NOISE_FREE_LABEL",
+    "REFERENCE_CONTROLLER",
+    "CellPlan",
+    "ComparisonPlan",
+    "ControllerSpec",
+    "Filters",
+    "Suite",
+    "SuiteEntry",
+    "cell_label",
+    "describe",
+    "expand",
+    "get_suite",
+    "suite_names",
+]
+
 DEFAULT_SOLVER = "clarabel"  # docs/method.md 8.1
-REFERENCE_CONTROLLER = "osc"  # variance ratios are relative to OSC w/ noise (docs/method.md 7)
-NOISE_FREE_LABEL = "osc w/o"  # the noise-free OSC reference rollout (scenario.X_ref)
 
 # Settings keys passed to SDP controllers for --sdp-time-limit (only to controllers that declare it in their
-# ``SETTINGS``, e.g. hcc: a limit for the whole stack's SDPs) and --accuracy, and to HQP for --hqp-solver.
+# settings, e.g. hcc: a limit for the whole stack's SDPs) and --accuracy, and for --hqp-solver to the controllers
+# that declare a QP solver setting.
 SDP_TIME_LIMIT_KEY = "time_limit"
 ACCURACY_KEY = "accuracy"
-HQP_SOLVER_KEY = "qp_solver"
+QP_SOLVER_KEY = "qp_solver"
 SF_STATE = {"hierarchy": "state"}  # hcc-sf solves the state-feedback hierarchy (docs/method.md 11), named explicitly
 
 
@@ -65,7 +98,8 @@ class SuiteEntry:
     Attributes:
         task: Registered task name or TOML path.
         controllers: Controllers compared on it (same noise bank).
-        horizon: Horizon override ``N`` (None: the stack's).
+        horizon: Horizon override ``N`` (None: the stack's own, the rule; only suites whose subject is the
+            horizon set one, and it is printed and stored).
         samples: Monte-Carlo runs per comparison.
         seeds: Noise-bank seeds (one comparison each).
         hcc: Overrides of the stack's ``[hcc]`` options.
@@ -131,12 +165,16 @@ class ComparisonPlan:
         seed: Noise-bank seed.
         samples: Monte-Carlo runs.
         cells: Its cells, the noise-free reference first.
+        file_horizon: The horizon in the task's file (``stack.horizon`` differs only under an override).
+        task: How the task was named: a registered task name, or the path of a file no registered task has.
     """
 
     stack: TaskStack
     seed: int
     samples: int
     cells: tuple[CellPlan, ...]
+    file_horizon: int = 0
+    task: str = ""
 
 
 @dataclass
@@ -154,6 +192,7 @@ class Filters:
     hqp_solver: str | None = None
     sdp_time_limit: float | None = None
     accuracy: str | None = None
+    settings: dict[str, dict[str, Any]] = field(default_factory=dict)  # --set: controller -> {key: value}
 
     @classmethod
     def from_args(cls, args: Any) -> Filters:
@@ -174,6 +213,7 @@ class Filters:
             hqp_solver=getattr(args, "hqp_solver", None),
             sdp_time_limit=getattr(args, "sdp_time_limit", None),
             accuracy=None if acc in (None, "default") else acc,
+            settings=parse_set(getattr(args, "set", None) or []),
         )
 
 
@@ -181,71 +221,55 @@ def _c(name: str, solvers: Sequence[str] = (), **settings: Any) -> ControllerSpe
     return ControllerSpec(name, dict(settings), tuple(solvers))
 
 
-# -- the suites ----------------------------------------------------------------------------------------------
-# default: a cross-section that finishes in minutes on 2 cores. The HCC formulation of every suite but `paper` is
-# `hcc-fast` (docs/method.md 8.1 "the fastest at equal cost", named explicitly): the docs/method.md 11 problem solved
-# by the Riccati dual method, the same optimum as the `hcc-sf` SDP and 5-300x faster (reports/benchmarks/README.md:
-# DIPC N = 30 about 0.4 s vs 0.5-1 s, Panda N = 30 about 0.2 s vs 45-100 s, where the SDP's last level also failed).
-# The DIPC keeps the paper's history-feedback `hcc` (N = 10: it grows as O(N²) variables, docs/method.md 10) because
-# the cs-weighted ablation is measured against it.
-_DEFAULT_BASELINES = (_c("osc"), _c("hqp"))
-_DEFAULT_STACKS: tuple[SuiteEntry, ...] = (
+# -- the built-in suites (entry points of group hccbench.suites) -----------------------------------------------
+# default: a cross-section that finishes in minutes on 2 cores, every stack at the horizon of its file. The HCC
+# formulation of every suite but `paper` is `hcc-fast` (docs/method.md 8.1 "the fastest at equal cost", named
+# explicitly): the docs/method.md 11 problem solved by the Riccati dual method, the same optimum as the `hcc-sf` SDP
+# and 5-300x faster (reports/benchmarks/README.md: DIPC N = 30 about 0.4 s vs 0.5-1 s, Panda N = 30 about 0.2 s vs
+# 45-100 s, where the SDP's last level also failed). The DIPC keeps the paper's history-feedback `hcc` because the
+# cs-weighted ablation is measured against it (at N = 30 one solve of about 10 s, shared by the seeds).
+DEFAULT_BASELINES = (_c("osc"), _c("hqp"))
+DEFAULT_STACKS: tuple[SuiteEntry, ...] = (
     SuiteEntry(
         "dipc_paper",
         # cs-weighted: the ablation (one SDP, summed costs, no hierarchy) shows what the hierarchy is worth
-        (*_DEFAULT_BASELINES, _c("hcc"), _c("hcc-fast", **SF_STATE), _c("cs-weighted")),
-        horizon=10,
+        (*DEFAULT_BASELINES, _c("hcc"), _c("hcc-fast", **SF_STATE), _c("cs-weighted")),
         samples=1000,
         seeds=(0, 1, 2),
     ),
     SuiteEntry(
-        "panda_reach",
-        (*_DEFAULT_BASELINES, _c("hcc-fast", **SF_STATE)),
-        horizon=10,
-        samples=200,
-        seeds=(0, 1),
-        optional=True,
+        "panda_reach", (*DEFAULT_BASELINES, _c("hcc-fast", **SF_STATE)), samples=200, seeds=(0, 1), optional=True
     ),
-    SuiteEntry(
-        "ur5_reach",
-        (*_DEFAULT_BASELINES, _c("hcc-fast", **SF_STATE)),
-        horizon=10,
-        samples=200,
-        seeds=(0, 1),
-        optional=True,
-    ),
+    SuiteEntry("ur5_reach", (*DEFAULT_BASELINES, _c("hcc-fast", **SF_STATE)), samples=200, seeds=(0, 1), optional=True),
 )
 
 
-def _default() -> Suite:
+def default_suite() -> Suite:
+    """The ``default`` suite (``hccbench run``): a cross-section, every stack at its own horizon."""
     return Suite(
         "default",
-        "cross-section: DIPC (N = 10; osc, hqp, hcc, hcc-fast, cs-weighted), Panda and UR5 (N = 10; osc, hqp, "
-        "hcc-fast); clarabel",
-        _DEFAULT_STACKS,
-        (*_DEFAULT_BASELINES, _c("hcc-fast", **SF_STATE)),
+        "cross-section at each stack's own horizon: DIPC (osc, hqp, hcc, hcc-fast, cs-weighted), Panda and UR5 "
+        "(osc, hqp, hcc-fast); clarabel",
+        DEFAULT_STACKS,
+        (*DEFAULT_BASELINES, _c("hcc-fast", **SF_STATE)),
     )
 
 
-def _paper() -> Suite:
+def paper_suite() -> Suite:
+    """The ``paper`` suite: the paper's DIPC scenario (Table I) at the file's N = 30."""
     return Suite(
         "paper",
-        "the paper's DIPC scenario (Table I): osc w/o, osc, hcc (and hcc-sf beside it); N = 30; 1000 runs",
-        (
-            SuiteEntry(
-                "dipc_paper", (_c("osc"), _c("hcc"), _c("hcc-sf", **SF_STATE)), horizon=30, samples=1000, seeds=(0,)
-            ),
-        ),
+        "the paper's DIPC scenario (Table I): osc w/o, osc, hcc (and hcc-sf beside it); 1000 runs",
+        (SuiteEntry("dipc_paper", (_c("osc"), _c("hcc"), _c("hcc-sf", **SF_STATE)), samples=1000, seeds=(0,)),),
         (_c("osc"), _c("hcc")),
     )
 
 
-def _all_robots() -> Suite:
+def all_robots_suite() -> Suite:
     """Every registered stack of every built-in robot, with osc, hqp and hcc-fast at the stack's own horizon.
 
     Stacks with torque limits (issue 7) also run the history formulation ``hcc``, which imposes them as input
-    chance constraints (hcc-fast falls back to the hcc-sf SDP there; at their N = 10 the history SDP is the
-    faster, 1-3 s per arm).
+    chance constraints (hcc-fast falls back to the hcc-sf SDP there).
     """
     ctrls = (_c("osc"), _c("hqp"), _c("hcc-fast", **SF_STATE))
     entries = []
@@ -260,73 +284,72 @@ def _all_robots() -> Suite:
     )
 
 
-def _scaling() -> Suite:
-    """Solve time and SDP size against horizon, DoF and levels: the grid of :mod:`hccbench.scaling`."""
-    from hccbench.scaling import scaling_suite
-
-    return scaling_suite()
-
-
-def _smoke() -> Suite:
-    """Seconds: OSC and HQP on the DIPC at N = 10, three seeds, few runs (tests and quick checks)."""
+def smoke_suite() -> Suite:
+    """Seconds: OSC and HQP on the DIPC, three seeds, few runs (tests and quick checks)."""
     ctrls = (_c("osc"), _c("hqp"))
     return Suite(
         "smoke",
-        "seconds: osc and hqp on the DIPC at N = 10, 3 seeds, 8 runs",
-        (SuiteEntry("dipc_paper", ctrls, horizon=10, samples=8, seeds=(0, 1, 2)),),
+        "seconds: osc and hqp on the DIPC, 3 seeds, 8 runs",
+        (SuiteEntry("dipc_paper", ctrls, samples=8, seeds=(0, 1, 2)),),
         ctrls,
     )
 
 
-SUITES: dict[str, Callable[[], Suite]] = {
-    "default": _default,
-    "paper": _paper,
-    "all-robots": _all_robots,
-    "scaling": _scaling,
-    "smoke": _smoke,
-}
+def suite_names() -> list[str]:
+    """Registered suite names, sorted (metadata only)."""
+    return registry.names("suites")
 
 
 def get_suite(name: str) -> Suite:
-    """The suite called ``name``.
+    """The suite called ``name`` (entry-point group ``hccbench.suites``).
 
     Raises:
-        UsageError: Unknown suite (message lists the valid ones).
+        UsageError: Unknown suite (message lists the valid ones), or a suite plugin that returns no Suite.
     """
-    if name not in SUITES:
-        raise UsageError(f"unknown suite '{name}' (valid: {', '.join(SUITES)})")
-    return SUITES[name]()
+    try:
+        factory = registry.load("suites", name)
+    except UnknownPluginError as exc:
+        close = f" Did you mean '{exc.close}'?" if exc.close else ""
+        raise UsageError(f"unknown suite '{name}' (valid: {', '.join(exc.available)});{close}") from None
+    suite = factory()
+    if not isinstance(suite, Suite):
+        raise UsageError(f"suite plugin '{name}' returned {type(suite).__name__}, not a Suite")
+    return suite
 
 
 # -- expansion -----------------------------------------------------------------------------------------------
-def _uses_sdp(name: str) -> bool:
-    return bool(getattr(registry.load("controllers", name), "uses_sdp", False))
-
-
-def _fmt(v: Any) -> str:
-    return f"{v:g}" if isinstance(v, float) else str(v)
-
-
-def cell_label(controller: str, solver: str, settings: dict[str, Any]) -> str:
-    """Human label of a cell: ``name[solver]{k=v,...}`` (solver and settings only when present)."""
-    lab = controller + (f"[{solver}]" if solver else "")
-    if settings:
-        lab += "{" + ",".join(f"{k}={_fmt(v)}" for k, v in sorted(settings.items())) + "}"
-    return lab
-
-
 def _is_path(task: str) -> bool:
-    return task.endswith(".toml") or "/" in task
+    return task.endswith(".toml") or os.sep in task or "/" in task
+
+
+def _task_file(task: str) -> str | None:
+    """The real path of a task's file (a path, or a registered task whose loader names its file), else None."""
+    if _is_path(task):
+        return os.path.realpath(task)
+    try:
+        path = getattr(registry.load("tasks", task), "path", None)
+    except UsageError:
+        return None
+    return os.path.realpath(path) if isinstance(path, str) and path else None
+
+
+def _registered_name(task: str) -> str:
+    """The registered name of a task given by the path of its file (the task itself otherwise)."""
+    if not _is_path(task):
+        return task
+    path = os.path.realpath(task)
+    return next((n for n in registry.names("tasks") if _task_file(n) == path), task)
 
 
 def _select_entries(suite: Suite, f: Filters, notes: list[str]) -> list[SuiteEntry]:
     entries = list(suite.entries)
     if f.tasks:
-        known = {e.task for e in entries}
-        kept = [e for e in entries if e.task in f.tasks]
-        for t in f.tasks:
-            if t not in known:
-                kept.append(SuiteEntry(t, suite.default_controllers))
+        files = {e.task: _task_file(e.task) for e in entries}
+        kept: list[SuiteEntry] = []
+        for t in map(_registered_name, f.tasks):
+            path = _task_file(t)
+            hits = [e for e in entries if e.task == t or (path is not None and files[e.task] == path)]
+            kept += [e for e in hits if e not in kept] if hits else [SuiteEntry(t, suite.default_controllers)]
         entries = kept
     out = []
     registered = set(registry.names("tasks"))
@@ -348,18 +371,45 @@ def _controllers_of(e: SuiteEntry, f: Filters) -> list[ControllerSpec]:
 
 def _settings_for(c: ControllerSpec, uses_sdp: bool, f: Filters, notes: list[str]) -> dict[str, Any]:
     s = dict(c.settings)
+    declared = declared_settings(c.name, registry.load("controllers", c.name))
     if uses_sdp:
         if f.sdp_time_limit is not None:
-            declared = getattr(registry.load("controllers", c.name), "SETTINGS", ())
             if SDP_TIME_LIMIT_KEY in declared:
                 s[SDP_TIME_LIMIT_KEY] = float(f.sdp_time_limit)
             elif (msg := f"controller '{c.name}' has no SDP time-limit setting; --sdp-time-limit ignored") not in notes:
                 notes.append(msg)
         if f.accuracy is not None:
             s[ACCURACY_KEY] = f.accuracy
-    if c.name == "hqp" and f.hqp_solver:
-        s[HQP_SOLVER_KEY] = f.hqp_solver
+    if f.hqp_solver and QP_SOLVER_KEY in declared:
+        s[QP_SOLVER_KEY] = f.hqp_solver
+    s.update(f.settings.get(c.name, {}))
     return s
+
+
+def _solvers_for(c: ControllerSpec, use: str, f: Filters) -> tuple[str, ...]:
+    """Back-ends of one controller.
+
+    ``--solver`` for those that solve with one, their own (or the default) for those that use one as a fallback
+    only, ``("",)`` for those without.
+    """
+    if use == registry.BACKEND_NONE:
+        return ("",)
+    if use == registry.BACKEND_REQUIRED and f.solvers:
+        return tuple(f.solvers)
+    return c.solvers or (DEFAULT_SOLVER,)
+
+
+def _horizon_notes(suite: Suite, plans: Sequence[ComparisonPlan], f: Filters, notes: list[str]) -> None:
+    """One note per task whose horizon differs from its file's (``--horizon`` or the suite's own)."""
+    moved: dict[tuple[str, int], list[int]] = {}
+    for p in plans:
+        if p.stack.horizon != p.file_horizon:
+            hs = moved.setdefault((p.stack.name, p.file_horizon), [])
+            if p.stack.horizon not in hs:
+                hs.append(p.stack.horizon)
+    who = f"--horizon {f.horizon}" if f.horizon is not None else f"suite '{suite.name}'"
+    for (task, file_n), hs in moved.items():
+        notes.append(f"{who}: {task} runs at N = {', '.join(map(str, sorted(hs)))} (its file: N = {file_n})")
 
 
 def expand(suite: Suite, f: Filters | None = None, notes: list[str] | None = None) -> list[ComparisonPlan]:
@@ -368,14 +418,15 @@ def expand(suite: Suite, f: Filters | None = None, notes: list[str] | None = Non
     Args:
         suite: The suite.
         f: CLI filters (None: the suite as defined).
-        notes: Receives one-line notes (skipped optional entries).
+        notes: Receives one-line notes (skipped optional entries, horizon overrides, a ``--solver`` that no
+            selected controller uses).
 
     Returns:
         The comparisons, in suite order (entry, then seed).
 
     Raises:
-        UsageError: The cross product is empty (the message says which filter removed everything), or a
-            negative/zero sample size or horizon.
+        UsageError: The cross product is empty (the message says which filter removed everything), a
+            negative/zero sample size or horizon, or a ``--set`` for a controller the run does not compare.
     """
     f = f or Filters()
     notes = notes if notes is not None else []
@@ -398,9 +449,10 @@ def expand(suite: Suite, f: Filters | None = None, notes: list[str] | None = Non
         robots_seen.append(stack.robot)
         if f.robots and stack.robot not in f.robots:
             continue
+        file_horizon = stack.horizon
         over: dict[str, Any] = {}
         horizon = f.horizon or e.horizon
-        if horizon is not None:
+        if horizon is not None and horizon != stack.horizon:
             over["horizon"] = int(horizon)
         hcc = dict(e.hcc)
         if f.execution:
@@ -411,22 +463,37 @@ def expand(suite: Suite, f: Filters | None = None, notes: list[str] | None = Non
             stack = stack.with_overrides(**over)
         cells = [CellPlan(REFERENCE_CONTROLLER, "", {"noise": False}, NOISE_FREE_LABEL, reference=True)]
         for c in _controllers_of(e, f):
-            sdp = _uses_sdp(c.name)
+            cls = registry.load("controllers", c.name)
+            sdp = bool(getattr(cls, "uses_sdp", False))
             settings = _settings_for(c, sdp, f, notes)
-            solvers = (tuple(f.solvers) if f.solvers else (c.solvers or (DEFAULT_SOLVER,))) if sdp else ("",)
-            for s in solvers:
+            for s in _solvers_for(c, registry.backend_use(cls), f):
                 lab = cell_label(c.name, s, settings)
                 if any(x.label == lab for x in cells):
                     continue
                 cells.append(CellPlan(c.name, s, settings, lab, uses_sdp=sdp))
         samples = int(f.samples or e.samples)
         for seed in f.seeds if f.seeds is not None else e.seeds:
-            plans.append(ComparisonPlan(stack, int(seed), samples, tuple(cells)))
+            plans.append(ComparisonPlan(stack, int(seed), samples, tuple(cells), file_horizon, e.task))
     if not plans:
         raise UsageError(
             f"no cells to run: no task of suite '{suite.name}' is for robot(s) {', '.join(f.robots or [])} "
             f"(robots of the selected tasks: {', '.join(sorted(set(robots_seen)))})"
         )
+    check_used(f.settings, {c.controller for p in plans for c in p.cells if not c.reference})
+    _horizon_notes(suite, plans, f, notes)
+    if f.solvers:
+        used = {
+            c.controller
+            for p in plans
+            for c in p.cells
+            if c.solver
+            and registry.backend_use(registry.load("controllers", c.controller)) == registry.BACKEND_REQUIRED
+        }
+        if not used:
+            notes.append(
+                f"--solver {','.join(f.solvers)}: no selected controller solves with an SDP back-end, so it changes "
+                "nothing (`hccbench list controllers` shows which do; hcc-fast uses one only as a fallback)"
+            )
     return plans
 
 
@@ -439,6 +506,7 @@ def describe(plans: Sequence[ComparisonPlan]) -> dict[str, Any]:
             {
                 "robot": p.stack.robot,
                 "horizon": p.stack.horizon,
+                "file_horizon": p.file_horizon,
                 "dt": p.stack.dt,
                 "seeds": [],
                 "samples": [],
@@ -453,6 +521,20 @@ def describe(plans: Sequence[ComparisonPlan]) -> dict[str, Any]:
     return {"comparisons": len(plans), "cells": sum(len(p.cells) for p in plans), "stacks": stacks}
 
 
-def with_seeds(entry: SuiteEntry, seeds: Sequence[int]) -> SuiteEntry:
-    """Copy of an entry with other seeds (helper for custom suites)."""
-    return replace(entry, seeds=tuple(seeds))
+def summary(suite: Suite) -> dict[str, Any]:
+    """``hccbench list suites`` row: name, description, comparisons, cells and horizons (per task and overall)."""
+    plans = expand(suite)
+    horizons: dict[str, list[int]] = {}
+    for p in plans:
+        hs = horizons.setdefault(p.stack.name, [])
+        if p.stack.horizon not in hs:
+            hs.append(p.stack.horizon)
+    return {
+        "name": suite.name,
+        "description": suite.description,
+        "comparisons": len(plans),
+        "cells": sum(len(p.cells) for p in plans),
+        "horizons": sorted({h for hs in horizons.values() for h in hs}),
+        "task_horizons": {t: sorted(hs) for t, hs in horizons.items()},
+        "file_horizons": sorted({p.file_horizon for p in plans}),
+    }

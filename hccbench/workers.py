@@ -34,11 +34,15 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+from hccbench.errors import UsageError
+
 if TYPE_CHECKING:
     from hccbench.evaluate import CellOutcome, RunRequest
     from hccbench.taskfile import TaskStack
 
 STARTUP_TIMEOUT = 300.0  # s for a fresh worker child to import hccbench and report ready
+CONNECT_TIMEOUT = 5.0  # s to reach a Dask scheduler given by --scheduler (distributed's default is 30 s)
+WORKERS_TIMEOUT = 120.0  # s for the first Dask worker to join
 BLAS_ENV = {
     "OMP_NUM_THREADS": "1",
     "OPENBLAS_NUM_THREADS": "1",
@@ -420,11 +424,15 @@ class WorkerPool:
 
             from distributed import Client, LocalCluster
         except ImportError as exc:
-            from hccbench.errors import UsageError
-
             raise UsageError("--executor dask needs distributed (pip install 'hccbench[dask]')") from exc
         if self.scheduler:
-            self.client = Client(self.scheduler)
+            try:
+                self.client = Client(self.scheduler, timeout=CONNECT_TIMEOUT)
+            except Exception as exc:  # noqa: BLE001 - OSError (timeout, refused), ValueError (bad address), ...
+                why = f"{exc}".splitlines()[0] if str(exc) else type(exc).__name__
+                raise UsageError(
+                    f"cannot reach the Dask scheduler '{self.scheduler}' within {CONNECT_TIMEOUT:g} s: {why}"
+                ) from None
         else:
             self.cluster = LocalCluster(
                 n_workers=self.jobs,
@@ -434,7 +442,11 @@ class WorkerPool:
                 silence_logs=logging.ERROR,
             )
             self.client = Client(self.cluster)
-        self.client.wait_for_workers(1)
+        try:
+            self.client.wait_for_workers(1, timeout=WORKERS_TIMEOUT)
+        except TimeoutError:
+            self.stop()
+            raise UsageError(f"no Dask worker joined the scheduler within {WORKERS_TIMEOUT:g} s") from None
         self.capacity = max(1, sum(self.client.nthreads().values()))
         self.pool = self.client.get_executor(pure=False)
 

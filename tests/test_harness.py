@@ -18,7 +18,7 @@ from pathlib import Path
 
 import pytest
 
-from hccbench import cli, harness, suites
+from hccbench import cli, harness, suites, workers
 
 ROOT = Path(__file__).resolve().parents[1]
 PAPER_TOML = ROOT / "tasks" / "dipc_paper.toml"
@@ -68,7 +68,8 @@ def _main(argv: list[str], capsys) -> tuple[int, str]:
         (["run", "--task", "dipc_papr"], "Did you mean 'dipc_paper'?"),
         (["run", "--controller", "osc,hcx"], "controller 'hcx' is not registered"),
         (["run", "--solver", "clarabell"], "solver 'clarabell' is not registered"),
-        (["run", "--suite", "nosuch"], "unknown suite 'nosuch' (valid: default, paper"),
+        (["run", "--suite", "nosuch"], "unknown suite 'nosuch' (valid: all-robots, default, paper, scaling, smoke)"),
+        (["run", "--suite", "smok"], "Did you mean 'smoke'?"),
         (["run", "--suite", "smoke", "--robot", "panda"], "no cells to run"),
         (["run", "--samples", "-3"], "expected a positive integer, got -3"),
         (["run", "--samples", "0"], "expected a positive integer, got 0"),
@@ -76,6 +77,20 @@ def _main(argv: list[str], capsys) -> tuple[int, str]:
         (["run", "--task", "/no/such/stack.toml"], "task file '/no/such/stack.toml' does not exist"),
         (["run", "--suite", "smoke", "--time-limit", "-1"], "expected a positive number of seconds"),
         (["run", "--tasks-dir", "/no/such/dir", "--task", "x"], "--tasks-dir '/no/such/dir' is not a directory"),
+        (["run", "--suite", "smoke", "--scheduler", "127.0.0.1:8786"], "--scheduler 127.0.0.1:8786 needs --executor"),
+        # --set: unknown controller, unknown key, wrong type, malformed, a controller the run does not compare,
+        # and a value the controller's own check rejects
+        (["run", "--suite", "smoke", "--set", "osx.kp=25"], "controller 'osx' is not registered"),
+        (["run", "--suite", "smoke", "--set", "osc.kq=25"], "controller 'osc' has no setting 'kq' (valid: damping, kd"),
+        (["run", "--suite", "smoke", "--set", "osc.kp=fast"], "--set osc.kp: expected a number, got 'fast'"),
+        (["run", "--suite", "smoke", "--set", "osc.kp=true"], "--set osc.kp: expected a number, got True"),
+        (["run", "--suite", "smoke", "--set", "hqp.damping=1"], "--set hqp.damping: expected a list, got 1"),
+        (["run", "--suite", "smoke", "--set", "osc.kp"], "--set 'osc.kp': expected CONTROLLER.KEY=VALUE"),
+        (["run", "--suite", "smoke", "--set", "hcc.chance=trace"], "controller 'hcc' is not in this run"),
+        (
+            ["run", "--suite", "smoke", "--controller", "hcc-fast", "--set", "hcc-fast.max_iter=abc"],
+            "controller 'hcc-fast': max_iter must be a positive integer, got 'abc'",
+        ),
     ],
 )
 def test_bad_input_is_one_line_and_exit_2(argv, needle, capsys, tmp_path):
@@ -91,6 +106,14 @@ def test_unwritable_output_directory(capsys, tmp_path):
     blocker.write_text("not a directory")
     rc, err = _main(["run", "--suite", "smoke", "--out", str(blocker / "sub")], capsys)
     assert rc == 2 and err.count("\n") == 1 and "is not writable" in err and str(blocker / "sub") in err
+    # an existing file as --out, for run, dry run, report and export alike
+    for argv in (["run", "--suite", "smoke", "--out"], ["run", "--suite", "smoke", "--dry-run", "--out"]):
+        rc, err = _main([*argv, str(blocker)], capsys)
+        assert rc == 2 and err == f"hccbench: error: --out '{blocker}' is a file, not a directory\n", err
+    for argv in (["report"], ["export"]):
+        rc, err = _main([*argv, str(blocker)], capsys)
+        assert rc == 2 and err == f"hccbench: error: '{blocker}' is a file, not a directory\n", err
+    assert blocker.read_text() == "not a directory"
 
 
 def test_bad_input_from_the_real_command_line(tmp_path):
@@ -128,6 +151,53 @@ def test_expansion_filters_and_solver_multiplication():
     assert by["hcc[clarabel]{time_limit=2}"].settings == {"time_limit": 2.0}
     suites.expand(suite, suites.Filters(tasks=["dipc_paper"], controllers=["hcc-sf"], sdp_time_limit=2.0), notes)
     assert any("hcc-sf" in n and "ignored" in n for n in notes)
+
+
+def test_solver_multiplies_only_controllers_that_solve_with_it():
+    suite = suites.get_suite("default")
+    f = suites.Filters(tasks=["dipc_paper"], controllers=["hcc-fast", "hcc-sf", "osc"], solvers=["clarabel", "scs"])
+    p = suites.expand(suite, f)[0]
+    labels = [c.label for c in p.cells]
+    # hcc-sf solves with the back-end: one cell per back-end; hcc-fast uses it only as a fallback: one cell
+    assert labels == ["osc w/o", "hcc-fast[clarabel]{hierarchy=state}", "hcc-sf[clarabel]", "hcc-sf[scs]", "osc"]
+    from hccbench import registry
+
+    uses = {n: registry.backend_use(registry.load("controllers", n)) for n in registry.names("controllers")}
+    assert uses["hcc-fast"] == registry.BACKEND_FALLBACK and uses["osc"] == uses["hqp"] == registry.BACKEND_NONE
+    assert all(uses[n] == registry.BACKEND_REQUIRED for n in ("hcc", "hcc-sf", "hcc-iter", "cs-weighted"))
+    # a --solver that no selected controller solves with changes nothing, and says so
+    for ctrls in (["osc", "hqp"], ["osc", "hcc-fast"]):
+        notes: list[str] = []
+        q = suites.expand(suite, suites.Filters(tasks=["dipc_paper"], controllers=ctrls, solvers=["scs"]), notes)[0]
+        assert [c.solver for c in q.cells if c.controller == "hcc-fast"] in ([], ["clarabel"])
+        assert any(n.startswith("--solver scs: no selected controller solves with an SDP back-end") for n in notes)
+    notes = []
+    suites.expand(suite, f, notes)
+    assert not any(n.startswith("--solver") for n in notes)
+
+
+def test_a_task_by_name_and_by_path_is_one_experiment():
+    """``--task dipc_paper`` and ``--task tasks/dipc_paper.toml``: the suite's entry, the file's horizon, one key."""
+    suite = suites.get_suite("default")
+    by_name = suites.expand(suite, suites.Filters(tasks=["dipc_paper"]))
+    by_path = suites.expand(suite, suites.Filters(tasks=[str(PAPER_TOML)]))
+    rel = suites.expand(suite, suites.Filters(tasks=[os.path.relpath(PAPER_TOML)]))
+    file_n = int(PAPER_TOML.read_text().split("horizon = ", 1)[1].split()[0])
+    for plans in (by_name, by_path, rel):
+        assert [(p.seed, p.samples, p.stack.horizon, p.file_horizon) for p in plans] == [
+            (s, 1000, file_n, file_n) for s in (0, 1, 2)
+        ]
+    hasher = harness.CodeHasher()
+    for a, b, c in zip(by_name, by_path, rel, strict=True):
+        assert a.stack.config() == b.stack.config() == c.stack.config() and a.cells == b.cells == c.cells
+        ka, kb, kc = (harness.comparison_keys(x, {}, hasher) for x in (a, b, c))
+        assert ka.cells == kb.cells == kc.cells and ka.prepares == kb.prepares
+    # the default suite overrides no horizon; --horizon does, and says so
+    notes: list[str] = []
+    assert all(p.stack.horizon == p.file_horizon for p in suites.expand(suite, None, notes))
+    assert not any("runs at N" in n for n in notes)
+    suites.expand(suite, suites.Filters(tasks=["dipc_paper"], horizon=10), notes)
+    assert notes == [f"--horizon 10: dipc_paper runs at N = 10 (its file: N = {file_n})"]
 
 
 # ---------------------------------------------------------------------------------------------- resume
@@ -168,9 +238,12 @@ def test_kill_9_and_resume_runs_only_the_missing_cells(tmp_path):
     assert len(after) == 30  # nothing lost
     con = sqlite3.connect(db)
     assert con.execute("SELECT count(DISTINCT cell_key) FROM cells").fetchone()[0] == 30  # nothing twice
-    runs = con.execute("SELECT run_id, status FROM runs ORDER BY run_id").fetchall()
+    runs = con.execute("SELECT run_id, status, finished_at FROM runs ORDER BY run_id").fetchall()
     con.close()
-    assert runs == [(1, "running"), (2, "completed")]  # the killed invocation never finished
+    # the killed invocation never finished: the next start saw its process gone and marked it interrupted
+    assert [(r[0], r[1]) for r in runs] == [(1, "interrupted"), (2, "completed")]
+    assert runs[0][2] is None  # when it died is unknown
+    assert "run 1 (pid " in res.stderr and "now 'interrupted'" in res.stderr
     for key, row in after.items():
         assert row["status"] == "ok" and row["attempts"] == 1  # no cell ran twice
         if key in before:  # untouched by the resume
@@ -229,7 +302,10 @@ def test_failures_are_recorded_and_the_sweep_completes(tmp_path):
     quick = stack_file(tmp_path, "quick", 6)
     common = ["--samples", "60", "--out", str(out), "--plain", "--no-record", "--jobs", "2"]
     sdp = ["run", "--task", quick, "--controller", "osc,hcc", "--sdp-time-limit", "1e-6", "--seeds", "0,1", *common]
-    hccbench(*sdp, "--no-report")
+    res = hccbench(*sdp, "--no-report", check=False)
+    # failed cells: exit 3 and their count, in one line at the end
+    assert res.returncode == 3, res.stderr
+    assert res.stderr.strip().splitlines()[-1].startswith("hccbench: error: 2 cells failed")
     rows = cells(out)
     hcc = "hcc[clarabel]{time_limit=1e-06}"
     assert {k: r["status"] for k, r in rows.items()} == {
@@ -237,15 +313,18 @@ def test_failures_are_recorded_and_the_sweep_completes(tmp_path):
         **{("quick", hcc, s): "time_limit" for s in (0, 1)},  # the back-end's status, shared by both seeds
     }
     assert all("time limit" in rows[("quick", hcc, s)]["error"] for s in (0, 1))
-    # failed cells are not done: the same command runs them again, and only them
-    hccbench(*sdp, "--no-report")
+    # failed cells are not done: the same command runs them again, and only them (--allow-failures: exit 0)
+    res = hccbench(*sdp, "--no-report", "--allow-failures")
+    assert "cells failed" not in res.stderr and "2 failed" in res.stderr
     again = cells(out)
     assert {k: r["attempts"] for k, r in again.items()} == {k: 1 if r["status"] == "ok" else 2 for k, r in rows.items()}
     # a comparison over the job time limit is killed and recorded, the sweep goes on
     slow = stack_file(tmp_path, "slow", 6, substeps=20000)
     res = hccbench(
-        "run", "--task", f"{slow},{quick}", "--controller", "osc", "--seeds", "2", "--time-limit", "4", *common
+        "run", "--task", f"{slow},{quick}", "--controller", "osc", "--seeds", "2", "--time-limit", "4", *common,
+        check=False,
     )
+    assert res.returncode == 3 and "hccbench: error: 2 cells failed" in res.stderr
     rows = cells(out)
     assert {k: r["status"] for k, r in rows.items() if k[2] == 2} == {
         ("slow", "osc w/o", 2): "timeout",
@@ -320,7 +399,8 @@ def test_a_killed_worker_fails_its_comparison_only(tmp_path):
             victim = kids[0]
             os.kill(victim, signal.SIGKILL)
     err = proc.communicate(timeout=240)[1]
-    assert victim is not None and proc.returncode == 0, err
+    assert victim is not None and proc.returncode == 3, err  # the crashed cells fail the run (exit 3)
+    assert err.strip().splitlines()[-1].startswith("hccbench: error: 2 cells failed"), err
     rows = cells(out)
     slow_rows = [r for (t, lab, s), r in rows.items() if t == "slow"]
     assert {r["status"] for r in slow_rows} == {"crashed"}
@@ -330,6 +410,27 @@ def test_a_killed_worker_fails_its_comparison_only(tmp_path):
 
 
 # ---------------------------------------------------------------------------------------------- executors
+def test_unreachable_scheduler_is_one_line_and_exit_2_within_seconds(tmp_path):
+    pytest.importorskip("distributed")
+    import socket
+
+    with socket.socket() as s:  # a port nothing listens on: bound, never listening
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+        out = tmp_path / "o"
+        t0 = time.monotonic()
+        proc = hccbench(
+            "run", "--suite", "smoke", "--executor", "dask", "--scheduler", f"127.0.0.1:{port}", "--out", str(out),
+            check=False, timeout=120,
+        )
+        elapsed = time.monotonic() - t0
+    assert proc.returncode == 2, proc.stderr
+    assert proc.stderr.count("\n") == 1 and proc.stderr.startswith("hccbench: error: cannot reach the Dask scheduler")
+    assert f"'127.0.0.1:{port}' within {workers.CONNECT_TIMEOUT:g} s" in proc.stderr
+    assert elapsed < workers.CONNECT_TIMEOUT + 20  # a connect timeout of seconds, not distributed's 30 s
+    assert not out.exists()  # nothing was created
+
+
 def test_local_pool_and_dask_give_bitwise_identical_results(tmp_path):
     pytest.importorskip("distributed")
     args = ["--suite", "smoke", "--controller", "osc,hqp,hcc", "--horizon", "6", "--samples", "6", "--seeds", "0,1"]

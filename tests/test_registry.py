@@ -41,10 +41,11 @@ BUILTIN_DISTS = {
     "solvers": "hccbench-solvers",
     "tasks": "hccbench-tasks",
     "controllers": "hccbench",
+    "suites": "hccbench",
 }
 # a misspelling per kind and the name difflib must suggest
 MISSPELT = {"robots": ("pand", "panda"), "tasks": ("dipc_papr", "dipc_paper"),
-            "controllers": ("osx", "osc"), "solvers": ("clarabl", "clarabel")}
+            "controllers": ("osx", "osc"), "solvers": ("clarabl", "clarabel"), "suites": ("defualt", "default")}
 PLUGIN_MODULES = ("hccbench_robots", "hccbench_solvers", "hccbench_tasks", "hccbench.controllers",
                   "hccbench_acrobot_tp", "hccbench_broken_tp", "pinocchio")
 
@@ -140,7 +141,7 @@ def test_unknown_name_without_close_match() -> None:
 def test_unknown_kind() -> None:
     with pytest.raises(UsageError) as exc:
         registry.names("robot")
-    assert str(exc.value) == "unknown registry kind 'robot' (valid: robots, tasks, controllers, solvers)"
+    assert str(exc.value) == "unknown registry kind 'robot' (valid: robots, tasks, controllers, solvers, suites)"
 
 
 def test_cli_unknown_robot_subprocess() -> None:

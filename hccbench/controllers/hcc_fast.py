@@ -46,6 +46,7 @@ class HCCFast(Controller):
     name = "hcc-fast"
     description = "HCC, docs/method.md 11 problem by a Riccati dual method (same optimum as hcc-sf; SDP fallback)"
     uses_sdp = True  # the back-end is the fallback; the harness shares and caches the preparation
+    sdp_backend = "fallback"  # --solver does not multiply it (hccbench.registry.backend_use)
     SETTINGS: ClassVar[tuple[str, ...]] = (
         "hierarchy",
         "chance",
