@@ -20,6 +20,7 @@ means they solve with it (``--solver`` multiplies them), unless they also declar
 from __future__ import annotations
 
 import importlib.util
+import sys
 from dataclasses import dataclass
 from importlib.metadata import EntryPoint, entry_points
 from typing import Any
@@ -38,11 +39,18 @@ def _group(kind: str) -> str:
     return f"hccbench.{kind}"
 
 
+_EP_CACHE: dict[tuple[str, tuple[str, ...]], dict[str, EntryPoint]] = {}
+
+
 def _entry_points(kind: str) -> dict[str, EntryPoint]:
-    eps: dict[str, EntryPoint] = {}
-    for ep in entry_points(group=_group(kind)):
-        eps.setdefault(ep.name, ep)  # first registration in sys.path order wins; `info` names the shadowed ones
-    return eps
+    """Name -> entry point of one group; read from the metadata once per ``sys.path`` (a scan takes ~0.1 s)."""
+    key = (_group(kind), tuple(sys.path))
+    if key not in _EP_CACHE:
+        eps: dict[str, EntryPoint] = {}
+        for ep in entry_points(group=key[0]):
+            eps.setdefault(ep.name, ep)  # first registration in sys.path order wins; `info` names the shadowed ones
+        _EP_CACHE[key] = eps
+    return dict(_EP_CACHE[key])
 
 
 def shadowed(kind: str) -> dict[str, list[str]]:
@@ -77,8 +85,14 @@ def code_source(kind: str, name: str) -> tuple[str, str]:
     The top-level module is that of the entry point's ``module:attr`` (e.g. ``hccbench_robots``); the
     distribution's own list of top-level names, when it has one, is read by :mod:`hccbench.codehash`.
     """
-    ep = _entry_point(kind, name)
-    return (ep.dist.name if ep.dist is not None else "?"), ep.module.partition(".")[0]
+    key = (kind, name, tuple(sys.path))
+    if key not in _SOURCE_CACHE:
+        ep = _entry_point(kind, name)
+        _SOURCE_CACHE[key] = (ep.dist.name if ep.dist is not None else "?"), ep.module.partition(".")[0]
+    return _SOURCE_CACHE[key]
+
+
+_SOURCE_CACHE: dict[tuple[str, str, tuple[str, ...]], tuple[str, str]] = {}
 
 
 def _entry_point(kind: str, name: str) -> EntryPoint:
