@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 from collections.abc import Sequence
 
@@ -146,8 +147,6 @@ def validate_run_names(args: argparse.Namespace) -> None:
     Raises:
         UnknownPluginError: The first unknown name (message lists the valid ones).
     """
-    import os
-
     _resolve_tasks_dirs(args)
     for r in args.robot or []:
         registry.check_name("robots", r)
@@ -172,8 +171,6 @@ def _resolve_tasks_dirs(args: argparse.Namespace) -> None:
     Raises:
         UsageError: A ``--tasks-dir`` that is not a directory.
     """
-    import os
-
     dirs = getattr(args, "tasks_dir", None) or []
     for d in dirs:
         if not os.path.isdir(d):

@@ -22,11 +22,14 @@ from typing import Any
 import numpy as np
 
 from hccbench import registry
+from hccbench.conic import make_solver
 from hccbench.controller import Policy
 from hccbench.labels import NOISE_FREE_LABEL, REFERENCE_CONTROLLER, cell_label
+from hccbench.metrics import compute_metrics
 from hccbench.results import ControllerRun
 from hccbench.scenario import Scenario, build_scenario
 from hccbench.sim import Rollouts, rollout
+from hccbench.store import CLIPPED_KEY
 from hccbench.taskfile import TaskStack
 
 
@@ -109,8 +112,6 @@ def prepare(scenario: Scenario, controller: str, solver: str, settings: dict[str
         ``(policy, seconds)``; failures are returned as the policy's status, exceptions of the controller
         become status ``error``.
     """
-    from hccbench.conic import make_solver
-
     t0 = time.perf_counter()
     try:
         cls = registry.load("controllers", controller)
@@ -179,8 +180,6 @@ def _simulate(sc: Scenario, req: RunRequest, bank: Any, X0: np.ndarray) -> Contr
 
 def _metrics(sc: Scenario, runs: list[ControllerRun]) -> dict[str, dict[str, Any]]:
     """:func:`hccbench.metrics.compute_metrics` of every run, relative to ``osc`` when it succeeded."""
-    from hccbench.metrics import compute_metrics
-
     ok = any(r.label == REFERENCE_CONTROLLER and r.status == "ok" for r in runs)
     return compute_metrics(sc, runs, reference=REFERENCE_CONTROLLER if ok else None)
 
@@ -260,8 +259,6 @@ def summarize(comp: Comparison) -> dict[str, CellOutcome]:
             for t, xs in zip(tasks, run.task_states, strict=True):
                 terminal[t.name] = np.ascontiguousarray(xs[keep, -1, : t.dim], dtype=float)
         if run.status == "ok" and run.rollouts is not None:  # every run (the clip metrics count all S)
-            from hccbench.store import CLIPPED_KEY
-
             terminal[CLIPPED_KEY] = np.asarray(run.rollouts.clipped, dtype=float)
         out[run.label] = CellOutcome(
             run.status,

@@ -651,9 +651,7 @@ def mark_dead_runs(store: Store) -> list[str]:
     for run_id, pid, host, token in store.running_runs():
         if not process_alive(pid, host, token):
             store.mark_interrupted(run_id)
-            notes.append(
-                f"run {run_id} (pid {pid}) was still marked running but its process is gone: now 'interrupted'"
-            )
+            notes.append(f"run {run_id} (pid {pid}) was marked running but its process is gone: now 'interrupted'")
     return notes
 
 

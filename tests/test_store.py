@@ -195,3 +195,76 @@ def test_export_csv_and_parquet(tmp_path):
     assert by["k1"]["m.ee.var_x.ci[1]"] == 0.2 and by["k2"]["seed"] == 4 and by["k2"]["m.diverged"] is None
     with pytest.raises(UsageError, match="unknown export format"):
         export(tmp_path, "xlsx")
+
+
+def test_read_only_open_writes_nothing_and_refuses_writes(tmp_path):
+    with Store(tmp_path) as st:
+        st.write_cell(_record("k1"))
+        st.begin_run(["hccbench", "run"], {}, {})
+    db = tmp_path / "results.sqlite"
+    before = {p.name: p.read_bytes() for p in tmp_path.iterdir()}
+    ro = Store.open_readonly(tmp_path)
+    assert ro is not None and ro.done_keys() == {"k1"} and len(ro.runs()) == 1
+    with pytest.raises(sqlite3.OperationalError):  # a read-only connection: writes fail
+        ro.write_cell(_record("k2"))
+    ro.close()
+    assert {p.name: p.read_bytes() for p in tmp_path.iterdir()} == before and db.is_file()
+    assert Store.open_readonly(tmp_path / "missing") is None and not (tmp_path / "missing").exists()
+    f = tmp_path / "afile"
+    f.write_text("x")
+    for call in (lambda: Store(f), lambda: Store.open_readonly(f)):
+        with pytest.raises(UsageError, match="is a file, not a directory"):
+            call()
+
+
+def test_runs_record_their_owner_and_older_stores_gain_the_columns(tmp_path):
+    with Store(tmp_path) as st:
+        rid = st.begin_run(["x"], {}, {}, (4242, "host-a", "boot:123"))
+        assert st.running_runs() == [(rid, 4242, "host-a", "boot:123")]
+        st.mark_interrupted(rid)
+        assert st.running_runs() == [] and st.runs()[0]["status"] == "interrupted"
+        st.end_run(rid, "completed")  # an explicit end still wins over nothing; mark_interrupted only touches running
+        st.mark_interrupted(rid)
+        assert st.runs()[0]["status"] == "completed"
+    # a store written before the owner columns existed: they are added on open, old rows have no owner
+    old = tmp_path / "old"
+    old.mkdir()
+    con = sqlite3.connect(old / "results.sqlite")
+    con.execute("CREATE TABLE meta (key TEXT PRIMARY KEY, value TEXT)")
+    con.execute("INSERT INTO meta VALUES ('schema_version', '1')")
+    con.execute(
+        "CREATE TABLE runs (run_id INTEGER PRIMARY KEY AUTOINCREMENT, started_at REAL, finished_at REAL, status TEXT,"
+        " argv_json TEXT, settings_json TEXT, environment_json TEXT)"
+    )
+    con.execute("INSERT INTO runs (started_at, status) VALUES (1.0, 'running')")
+    con.commit()
+    con.close()
+    with Store(old) as st:
+        assert st.running_runs() == [(1, 0, "", "")]
+        st.begin_run(["y"], {}, {}, (1, "h", "t"))
+        assert [r["pid"] for r in st.runs()] == [None, 1]
+
+
+def test_process_alive_tells_dead_and_reused_pids(tmp_path):
+    import socket
+
+    from hccbench.harness import mark_dead_runs, process_alive, process_token
+
+    host = socket.gethostname()
+    me = os.getpid()
+    assert process_alive(me, host, process_token(me))
+    child = subprocess.Popen([sys.executable, "-c", "pass"])
+    token = process_token(child.pid)
+    child.wait()  # reaped: no process has that pid any more
+    assert not process_alive(child.pid, host, token)
+    if process_token(me):  # Linux: a live pid with another start token is another process (a reused pid)
+        assert not process_alive(me, host, process_token(me) + "0")
+    assert process_alive(child.pid, "another-host", token)  # cannot be checked from here: left alone
+    assert process_alive(0, host, "")  # an old row without an owner: left alone
+    with Store(tmp_path) as st:
+        dead = st.begin_run(["dead"], {}, {}, (child.pid, host, token))
+        alive = st.begin_run(["alive"], {}, {}, (me, host, process_token(me)))
+        notes = mark_dead_runs(st)
+        assert [r["status"] for r in st.runs()] == ["interrupted", "running"]
+        assert notes == [f"run {dead} (pid {child.pid}) was marked running but its process is gone: now 'interrupted'"]
+        assert [r for r, *_ in st.running_runs()] == [alive]
