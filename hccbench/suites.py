@@ -333,12 +333,30 @@ def _task_file(task: str) -> str | None:
     return os.path.realpath(path) if isinstance(path, str) and path else None
 
 
+def _same_bytes(a: str, b: str) -> bool:
+    try:
+        with open(a, "rb") as fa, open(b, "rb") as fb:
+            return fa.read() == fb.read()
+    except OSError:
+        return False
+
+
 def _registered_name(task: str) -> str:
-    """The registered name of a task given by the path of its file (the task itself otherwise)."""
+    """The registered name of a task given by the path of its file (the task itself otherwise).
+
+    A path names a registered task when it is that task's file, or a file of the same name with the same bytes
+    (e.g. ``tasks/panda_reach.toml`` of another checkout).
+    """
     if not _is_path(task):
         return task
     path = os.path.realpath(task)
-    return next((n for n in registry.names("tasks") if _task_file(n) == path), task)
+    for name in registry.names("tasks"):
+        own = _task_file(name)
+        if own is not None and (
+            own == path or (os.path.basename(own) == os.path.basename(path) and _same_bytes(own, path))
+        ):
+            return name
+    return task
 
 
 def _select_entries(suite: Suite, f: Filters, notes: list[str]) -> list[SuiteEntry]:

@@ -176,22 +176,37 @@ def test_solver_multiplies_only_controllers_that_solve_with_it():
     assert not any(n.startswith("--solver") for n in notes)
 
 
-def test_a_task_by_name_and_by_path_is_one_experiment():
+def test_a_task_by_name_and_by_path_is_one_experiment(tmp_path):
     """``--task dipc_paper`` and ``--task tasks/dipc_paper.toml``: the suite's entry, the file's horizon, one key."""
     suite = suites.get_suite("default")
     by_name = suites.expand(suite, suites.Filters(tasks=["dipc_paper"]))
     by_path = suites.expand(suite, suites.Filters(tasks=[str(PAPER_TOML)]))
     rel = suites.expand(suite, suites.Filters(tasks=[os.path.relpath(PAPER_TOML)]))
+    (tmp_path / "checkout").mkdir()
+    same = tmp_path / "checkout" / "dipc_paper.toml"  # the same file in another checkout
+    same.write_bytes(PAPER_TOML.read_bytes())
+    by_copy = suites.expand(suite, suites.Filters(tasks=[str(same)]))
     file_n = int(PAPER_TOML.read_text().split("horizon = ", 1)[1].split()[0])
-    for plans in (by_name, by_path, rel):
+    for plans in (by_name, by_path, rel, by_copy):
         assert [(p.seed, p.samples, p.stack.horizon, p.file_horizon) for p in plans] == [
             (s, 1000, file_n, file_n) for s in (0, 1, 2)
         ]
     hasher = harness.CodeHasher()
-    for a, b, c in zip(by_name, by_path, rel, strict=True):
-        assert a.stack.config() == b.stack.config() == c.stack.config() and a.cells == b.cells == c.cells
-        ka, kb, kc = (harness.comparison_keys(x, {}, hasher) for x in (a, b, c))
-        assert ka.cells == kb.cells == kc.cells and ka.prepares == kb.prepares
+    for a, b, c, d in zip(by_name, by_path, rel, by_copy, strict=True):
+        assert a.stack.config() == b.stack.config() == c.stack.config() == d.stack.config()
+        assert a.cells == b.cells == c.cells == d.cells
+        ka, kb, kc, kd = (harness.comparison_keys(x, {}, hasher) for x in (a, b, c, d))
+        assert ka.cells == kb.cells == kc.cells == kd.cells and ka.prepares == kb.prepares == kd.prepares
+    # another file (another name, or other bytes) is a task of its own: the suite's default controllers
+    other = tmp_path / "mine.toml"
+    other.write_bytes(PAPER_TOML.read_bytes())
+    edited = tmp_path / "checkout2" / "dipc_paper.toml"
+    edited.parent.mkdir()
+    edited.write_text(PAPER_TOML.read_text() + "# mine\n")
+    for path in (other, edited):
+        (p,) = suites.expand(suite, suites.Filters(tasks=[str(path)]))
+        assert p.task == str(path) and p.samples == 100
+        assert {c.controller for c in p.cells} == {"osc", "hqp", "hcc-fast"}
     # the default suite overrides no horizon; --horizon does, and says so
     notes: list[str] = []
     assert all(p.stack.horizon == p.file_horizon for p in suites.expand(suite, None, notes))
