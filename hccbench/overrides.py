@@ -7,10 +7,11 @@ unknown key or a value of the wrong type is a :class:`~hccbench.errors.UsageErro
 bad value and the valid ones. Values that pass the type check are then checked by the controller's own
 constructor (allowed choices, ranges), which the harness runs once per (controller, settings) before any job.
 
-The declaration is read by ONE function, :func:`declared_settings`: today the per-controller ``SETTINGS`` name
-tuples (types unknown: the constructor checks the values), and for the controllers that declare no tuple yet
-(``osc``, ``hqp``) the names and types of the settings they read (:data:`INTERIM_TYPES`). When the controllers
-declare typed settings, that function reads them instead and the table goes.
+Everything a controller declares is read by ONE function, :func:`validate_setting` (through
+:func:`declared_settings`): today the per-controller ``SETTINGS`` name tuples (types unknown: the constructor
+checks the values), and for the controllers that declare no tuple yet (``osc``, ``hqp``) the names and types of the
+settings they read (:data:`INTERIM_TYPES`). When the controllers declare typed settings (a settings dataclass per
+controller and its validating function), :func:`validate_setting` calls that instead and the table goes.
 """
 
 from __future__ import annotations
@@ -94,14 +95,27 @@ def parse_set(items: Iterable[str]) -> dict[str, dict[str, Any]]:
             raise UsageError(f"--set '{item}': expected CONTROLLER.KEY=VALUE, e.g. osc.kp=25")
         key = key.strip()
         cls = registry.load("controllers", controller)
-        declared = declared_settings(controller, cls)
-        if key not in declared:
-            valid = ", ".join(sorted(declared)) or "none"
-            raise UsageError(
-                f"--set {controller}.{key}: controller '{controller}' has no setting '{key}' (valid: {valid})"
-            )
-        out.setdefault(controller, {})[key] = _checked(f"{controller}.{key}", parse_value(text.strip()), declared[key])
+        out.setdefault(controller, {})[key] = validate_setting(controller, cls, key, parse_value(text.strip()))
     return out
+
+
+def validate_setting(name: str, cls: Any, key: str, value: Any) -> Any:
+    """One setting of one controller, checked against its declaration; returns the value to use.
+
+    Args:
+        name: Registered controller name.
+        cls: The loaded controller class.
+        key: Setting name.
+        value: Parsed value (:func:`parse_value`).
+
+    Raises:
+        UsageError: An undeclared key (the message lists the declared ones) or a value of the wrong type.
+    """
+    declared = declared_settings(name, cls)
+    if key not in declared:
+        valid = ", ".join(sorted(declared)) or "none"
+        raise UsageError(f"--set {name}.{key}: controller '{name}' has no setting '{key}' (valid: {valid})")
+    return _checked(f"{name}.{key}", value, declared[key])
 
 
 def check_used(settings: Mapping[str, Mapping[str, Any]], selected: Iterable[str]) -> None:

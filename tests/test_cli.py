@@ -189,3 +189,22 @@ def test_report_and_export_default_to_runs_latest(tmp_path):
         == "hccbench: error: cannot write the export to '/proc/x.csv': " + (res.stderr.split("': ", 1)[1])
     )
     assert res.stderr.count("\n") == 1
+
+
+def test_set_values_are_toml_and_checked_against_the_declaration():
+    from hccbench.errors import UsageError
+    from hccbench.overrides import parse_set, parse_value
+
+    assert parse_value("25") == 25 and parse_value("2.5e-3") == 2.5e-3 and parse_value("true") is True
+    assert parse_value('"daqp"') == "daqp" == parse_value("daqp") and parse_value("[0.1, 2]") == [0.1, 2]
+    assert parse_value("{eps_abs = 1e-9}") == {"eps_abs": 1e-9}
+    got = parse_set(["osc.kp=25", "osc.damping=[0.5, 0.5, 0.5]", "hqp.qp_solver=daqp", "hcc.chance=trace"])
+    assert got == {
+        "osc": {"kp": 25.0, "damping": [0.5, 0.5, 0.5]},
+        "hqp": {"qp_solver": "daqp"},
+        "hcc": {"chance": "trace"},
+    }
+    assert isinstance(got["osc"]["kp"], float)  # an integer is a number: 25 and 25.0 are one cell
+    for bad in ("osc.kp=[1]", "hqp.qp_options=1", "hqp.qp_solver=3", "osc=1", ".kp=1", "osc.=1"):
+        with pytest.raises(UsageError):
+            parse_set([bad])
