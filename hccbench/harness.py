@@ -394,7 +394,6 @@ class Sweep:
         return all(k in self.prep for k in comp.prep_keys.values())
 
     def _compare_job(self, comp: _Comparison) -> CompareJob:
-
         reqs = []
         for c in comp.needed:
             if c.reference:
@@ -426,7 +425,6 @@ class Sweep:
         return 0, 0, reasons
 
     def _on_compare(self, comp: _Comparison, reply: Any) -> tuple[int, int, list[str]]:
-
         p = comp.plan
         n_ok = n_fail = 0
         reasons: list[str] = []
