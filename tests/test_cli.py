@@ -208,3 +208,22 @@ def test_set_values_are_toml_and_checked_against_the_declaration():
     for bad in ("osc.kp=[1]", "hqp.qp_options=1", "hqp.qp_solver=3", "osc=1", ".kp=1", "osc.=1"):
         with pytest.raises(UsageError):
             parse_set([bad])
+
+
+@pytest.mark.parametrize(
+    ("args", "needle"),
+    [
+        (["--set", "nosuch.kp=1"], "controller 'nosuch' is not registered"),
+        (["--set", "osc.nosuch=1"], "controller 'osc' has no setting 'nosuch' (valid: "),
+        (["--set", "osc.kp=[1, 2]"], "--set osc.kp: expected a number, got [1, 2]"),
+        (["--scheduler", "127.0.0.1:8786"], "needs --executor dask"),
+        (["--out", "FILE"], "is a file, not a directory"),
+    ],
+)
+def test_bad_run_input_from_the_real_command_line(args, needle, tmp_path):
+    f = tmp_path / "a-file"
+    f.write_text("x")
+    res = hccbench("run", "--suite", "smoke", *[str(f) if a == "FILE" else a for a in args], cwd=tmp_path, check=False)
+    assert res.returncode == 2 and res.stderr.count("\n") == 1 and res.stderr.startswith("hccbench: error: ")
+    assert needle in res.stderr and "Traceback" not in res.stderr and res.stdout == ""
+    assert not (tmp_path / "runs").exists()  # nothing was created
