@@ -25,8 +25,9 @@ accepted production point violates the normalised LMIs by up to ~2e-7 (measured;
 acceptance check allows 1e-6) and its cost moves by (sensitivity ~1-3) x that: measured ≤ 4.2e-7 for check 2,
 ≤ 1.5e-9 for check 1, ≤ 9.1e-6 for check 3. SCS: 1e-4 / 1e-3 (first-order method at the back-end's default
 accuracy; measured ≤ 1.8e-6 for checks 1-2 and ≤ 1.4e-5 for check 3). Constraint residuals of the production
-solution in check 4: 1e-6 (interior point, the back-end's acceptance tolerance) / 1e-4 (SCS), relative to the
-bound.
+solution in check 4, relative to the bound: ``2ε + ε²`` for the point's own verified cone residual ``ε`` (which
+the production accepts up to the back-end's ``verify_tol`` or ``accept_tol``), or constraint generation's
+``cg_tol`` for a stage it left out (:func:`bound_tolerance`).
 
 The checks that need no production code (the cvxpy model against a Riccati recursion and the lifting against
 a direct simulation of the linear recursion) run even when the production modules are missing.
@@ -59,8 +60,8 @@ PRODUCTION = all(
     for m in ("hccbench.hcc.sdp", "hccbench.hcc.lifting", "hccbench.controllers.hcc")
 )
 BACKENDS = ("clarabel", "scs", "cvxpy:CLARABEL")
-# (same-input, end-to-end, constraint residual) relative tolerances; see the module docstring
-TOL = {"ip": (1e-5, 1e-4, 1e-6), "scs": (1e-4, 1e-3, 1e-4)}
+# (same-input, end-to-end) relative cost tolerances; see the module docstring. Constraint residuals: bound_tolerance.
+TOL = {"ip": (1e-5, 1e-4), "scs": (1e-4, 1e-3)}
 
 
 def kind(backend: str) -> str:
@@ -223,9 +224,35 @@ def torques(sol) -> list[tuple[np.ndarray, np.ndarray]]:
     return [(blkdiag(t.Z) @ t.L, blkdiag(t.Z) @ t.v) for t in sol.tasks]
 
 
-def check_production_solution(
-    sc, sol, tol_res: float, chance: bool, margin: float, chance_margin: float, prestabilize: bool = True
-):
+# Two evaluations of one policy (production lifting, this module's explicit products) agree to rounding: the
+# cost bookkeeping check below asserts 1e-9 relative, so 1e-9 is what a covariance may differ by between them.
+ROUNDING = 1e-9
+
+
+def bound_tolerance(task_solution) -> float:
+    """Relative violation of an imposed bound that a production task's *accepted* point may show.
+
+    Every bound is imposed in units of itself, ``[[I − D Dᵀ, F], [Fᵀ, I]] ⪰ 0`` (hccbench/hcc/sdp.py
+    ``_bound_piece``; an SOC when the block is 1-D), and the accepted point's cones hold to its verified
+    residual ``ε`` (``info["verification"]``: the smallest eigenvalue over all PSD cones, the smallest SOC
+    margin), which the production accepts only up to the back-end's ``verify_tol`` x max(1, ‖b‖∞) (optimal:
+    1e-6 for Clarabel) or ``accept_tol`` x that (inaccurate: 1e-5). ``M + εI ⪰ 0`` gives, by the Schur
+    complement, ``D Dᵀ + F Fᵀ ⪯ (1 + ε)² I``: the bound is met to ``2ε + ε²`` relative. A chance stage that
+    constraint generation left out holds only to its ``cg_tol`` (1e-6 relative, ``solve_sdp``). Measured on
+    the DIPC, N = 10, chance_margin 1 (AMD EPYC, Haswell kernel): ε = 6.5e-7 on task 2, violation 1.29e-6
+    = 2ε; a 1 % error of the production's covariance (1e-2) stays far outside.
+    """
+    import inspect
+
+    from hccbench.hcc.sdp import solve_sdp
+
+    ver = task_solution.info.get("verification") or {}
+    eps = max(0.0, -float(ver.get("psd_min_eig", 0.0)), -float(ver.get("soc_min", 0.0)))
+    cg_tol = float(inspect.signature(solve_sdp).parameters["cg_tol"].default)
+    return max(cg_tol, 2.0 * eps + eps**2) + ROUNDING
+
+
+def check_production_solution(sc, sol, chance: bool, margin: float, chance_margin: float, prestabilize: bool = True):
     """Check 4: the production policy in the cvxpy path's model (cost bookkeeping, constraints, causality)."""
     m = build_model(sc, prestabilize)
     tasks = sc.stack.tasks
@@ -233,16 +260,18 @@ def check_production_solution(
     for i, (e, t) in enumerate(zip(ev, sol.tasks, strict=True)):
         assert rel(e["objective"], t.objective) < 1e-9, (t.name, e["objective"], t.objective)
         assert e["causality"] == 0.0, t.name
+        tol_res = bound_tolerance(t)
         for j in range(i + 1):
             tj = tasks[j]
             bound = (margin if j == i else 1.0) * tj.sigma_d
             ev_b = np.linalg.eigvalsh(bound - e["cov_N_all"][tj.name])
-            assert ev_b.min() > -tol_res * np.abs(bound).max(), (t.name, tj.name, ev_b)
+            # Σ ⪯ (1 + tol)·bound implies eig(bound − Σ) ≥ −tol·λ_max(bound)
+            assert ev_b.min() > -tol_res * np.linalg.eigvalsh(bound)[-1], (t.name, tj.name, ev_b, tol_res)
             assert np.allclose(e["mean_N_all"][tj.name], m.target_offset[j], atol=1e-7)
             if chance:
                 c = (chance_margin if j == i else 1.0) * m.c[j]
                 worst = e["lmax_all"][tj.name][1:-1].max()
-                assert worst <= c * (1 + tol_res), (t.name, tj.name, worst, c)
+                assert worst <= c * (1 + tol_res), (t.name, tj.name, worst, c, tol_res)
 
 
 def compare(
@@ -250,7 +279,7 @@ def compare(
 ):
     sol = production(sc, backend, options, accuracy)
     assert sol.status == "ok", (sol.status, sol.message)
-    same, e2e, res_tol = TOL[kind(backend)]
+    same, e2e = TOL[kind(backend)]
     names = [t.name for t in sol.tasks]
     assert names == [t.name for t in sc.stack.tasks]
     # 1. task 1
@@ -264,7 +293,7 @@ def compare(
     # 3. end to end
     assert rel(mine[1]["objective"], sol.tasks[1].objective) < e2e, (mine[1]["objective"], sol.tasks[1].objective)
     # 4. the production solution, evaluated independently
-    check_production_solution(sc, sol, res_tol, chance == "lmax", sc.stack.hcc["margin"], chance_margin, prestabilize)
+    check_production_solution(sc, sol, chance == "lmax", sc.stack.hcc["margin"], chance_margin, prestabilize)
     return sol
 
 
@@ -316,9 +345,9 @@ def test_dipc_n10_chance_on_without_chance_margin_agrees(dipc10):
     # An accepted "inaccurate" production point violates the preserved task-1 chance LMIs by up to its
     # accept_tol (1e-5; measured 6.9e-6), which lowers its cost by the same relative order (measured 7.7e-6).
     inaccurate = sol.tasks[1].status == "inaccurate"
-    tol, res_tol = (1e-4, 1e-5) if inaccurate else TOL["ip"][::2]
+    tol = 1e-4 if inaccurate else TOL["ip"][0]
     assert rel(fixed[1]["objective"], sol.tasks[1].objective) < tol, (fixed[1]["objective"], sol.tasks[1].objective)
-    check_production_solution(dipc10, sol, res_tol, True, dipc10.stack.hcc["margin"], 1.0)
+    check_production_solution(dipc10, sol, True, dipc10.stack.hcc["margin"], 1.0)
 
 
 @needs_production

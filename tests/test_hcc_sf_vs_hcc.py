@@ -13,12 +13,26 @@ import dataclasses
 
 import numpy as np
 import pytest
+from hccbench_solvers.clarabel_ import ACCURACY
 from test_hcc_sf import ur5_stack
 
 from hccbench.conic import make_solver
 from hccbench.hcc import lifting, sdp, sf
 from hccbench.scenario import build_scenario
 from hccbench.taskfile import resolve_task
+
+# Agreement of a covariance predicted by the two formulations, relative to its bound. hcc-sf accepts a point
+# whose exactly propagated covariance meets every bound to its accept_tol (sf.SFOptions: 1e-4 relative; the
+# recovered gains amplify the SDP's residuals); hcc's accepted LMIs hold to ≈ 2 x verify_tol = 2e-6 (see
+# tests/test_hcc_crosscheck.py). In a direction that no active bound pins, the covariance is set by optimality
+# alone: a point at relative duality gap δ (Clarabel's default tol_gap_rel = 1e-8) is within √δ of the optimum
+# (quadratic growth of the cost, J − J* ≥ ‖Δ‖²) and the covariance, quadratic in the factor, within 2√δ = 2e-4.
+# Sum: 3e-4 of Σ^d; a 1 % change of a 2.8e-4 entry (ur5, Σ^d = 4e-4 I) is 9x outside.
+COV_RTOL = (
+    sf.SFOptions().accept_tol
+    + 2.0 * make_solver("clarabel").verify_tol["default"]
+    + 2.0 * ACCURACY["default"]["tol_gap_rel"] ** 0.5
+)
 
 
 def _scenarios():
@@ -63,9 +77,10 @@ def test_task1_same_predicted_covariances(both):
     S_sf = np.einsum("tdx,txy,tey->tde", model.G[0], r1.sys.dx_cov(r1.Sigma), model.G[0])
     S_h = h1.task_cov(0)
     n1 = tasks[0].n_pos
-    # the constrained terminal position block: to solver accuracy relative to Σ^d
-    np.testing.assert_allclose(S_sf[N, :n1, :n1], S_h[N, :n1, :n1], atol=1e-5 * np.abs(tasks[0].sigma_d).max())
-    # the whole task-state covariance at every stage, relative to its size
+    # the constrained terminal position block, relative to Σ^d (COV_RTOL; measured on ur5, AMD EPYC, Haswell
+    # kernel: 2.9e-5, in the direction the bound leaves free)
+    np.testing.assert_allclose(S_sf[N, :n1, :n1], S_h[N, :n1, :n1], atol=COV_RTOL * np.abs(tasks[0].sigma_d).max())
+    # the whole task-state covariance at every stage, relative to its size (COV_RTOL rounded up)
     for t in range(1, N + 1):
         np.testing.assert_allclose(S_sf[t], S_h[t], atol=5e-4 * np.abs(S_sf[t]).max())
     del sc
@@ -79,7 +94,7 @@ def test_task2_same_optimum_with_the_same_task1_gains(both):
     n2 = tasks[1].n_pos
     S_sf = model.G[1][N, :n2] @ res.Sigma[N] @ model.G[1][N, :n2].T
     S_h = h2.task_cov(1)[N][:n2, :n2]
-    np.testing.assert_allclose(S_sf, S_h, atol=1e-4 * np.abs(tasks[1].sigma_d).max())
+    np.testing.assert_allclose(S_sf, S_h, atol=COV_RTOL * np.abs(tasks[1].sigma_d).max())
 
 
 @pytest.mark.parametrize("chance", ["lmax", "off"])
