@@ -51,6 +51,14 @@ def dipc30():
     return sc, model, tasks, opts, fast, sdp
 
 
+def bound_price(info: dict) -> float:
+    """``Σ_j tr Λ_j`` of a level's dual solve: its last round's back-off ``b`` costs ``b Σ tr Λ``
+    (``gap_rel − gap_backed_rel = b Σ tr Λ / J``, hccbench/hcc/riccati_dual.py)."""
+    last = info["dual"]["rounds"][-1]
+    assert last["backoff"] > 0, last
+    return (last["gap_rel"] - last["gap_backed_rel"]) * abs(last["cost"]) / last["backoff"]
+
+
 @pytest.fixture(scope="module")
 def dipc10():
     return scenario("dipc_paper", 10)
@@ -209,7 +217,14 @@ def test_noise_hierarchy_same_optimum_as_the_augmented_sdp(dipc10):
     )
     assert ref.status == "ok", ref.message
     assert fast.tasks[1].info["exact_cost"] == pytest.approx(ref.tasks[1].info["exact_cost"], rel=1e-5)
-    assert fast.tasks[1].info["dual_value"] <= ref.tasks[1].info["objective"] * (1 + 1e-6)
+    # Weak duality, g ≤ J*, against the SDP's value: an accepted SDP point meets each bound to 2 verify_tol
+    # (relative, Schur complement of its normalised LMI), and a point that far outside the bounds may cost up to
+    # 2 verify_tol · Σ tr Λ less than J* (the optimal value as a function of the bounds has subgradient −Λ), plus
+    # its relative gap tol_gap_rel. Σ tr Λ is the price of the bounds, 12 J here (bound_price): 2.4e-5 relative
+    # (measured: the SDP value below the dual by 1.5e-6 on one BLAS kernel, above by 1.2e-6 on another).
+    verify_tol = make_solver("clarabel").verify_tol["default"]
+    slack = 2.0 * verify_tol * bound_price(fast.tasks[1].info) + 1e-8 * abs(ref.tasks[1].info["objective"])
+    assert fast.tasks[1].info["dual_value"] <= ref.tasks[1].info["objective"] + slack
     pol = HCCFast(hierarchy="noise").prepare(dipc10)
     assert pol.status == "ok" and type(pol.policy).__name__ == "AugmentedPolicy"
 
