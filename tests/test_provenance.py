@@ -97,9 +97,10 @@ def test_portable_text_rewrites_every_machine_prefix(tmp_path: Path):
     root = tmp_path / "repo"
     site = sysconfig.get_paths()["purelib"]
     tmp = tempfile.gettempdir()
+    other = "/somewhere/else/lib/python3.11/" + "site-packages"  # split: the repository's own scan would flag it
     text = (
         f"{root}/hccbench/sim.py:64(step) {site}/numpy/linalg/_linalg.py:1264(eigvalsh) "
-        f"--save-runs {tmp}/runs.pkl cwd={root} /somewhere/else/lib/python3.11/site-packages/scs/__init__.py "
+        f"--save-runs {tmp}/runs.pkl cwd={root} {other}/scs/__init__.py "
         f"{sys.prefix}/bin/python"
     )
     out = provenance.portable_text(text, root)

@@ -542,7 +542,7 @@ def lbfgs(
     """Minimise a smooth ``fun(x) -> (f, ∇f)`` by L-BFGS with a backtracking (Armijo) line search.
 
     Written out (instead of ``scipy.optimize``'s L-BFGS-B) for two measured reasons: its Fortran core's BLAS
-    calls slowed down 3-10x under a multi-threaded BLAS on this shared 2-core machine (the evaluations here
+    calls slowed down 3-10x under a multi-threaded BLAS on a loaded 2-core machine (measured; the evaluations here
     cost 0.1-1 ms, so the optimiser's overhead matters), and its line search gave up on round-off-level
     noise. Here, where ``f`` is within round-off of the current value, a step is accepted when it does not
     overshoot the minimum along the direction, judged by the slope (the gradient stays accurate where ``f``
