@@ -24,7 +24,6 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import subprocess
 import sys
 import time
 from collections.abc import Mapping, Sequence
@@ -34,6 +33,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from hccbench import provenance
 from hccbench.errors import HccbenchError, UsageError
 
 if TYPE_CHECKING:
@@ -45,12 +45,12 @@ if TYPE_CHECKING:
 # The paper's published values: the ONLY typed-in numbers of this module.
 # Source: "Hierarchical Task-Space Optimal Covariance Control with Chance Constraints", section IV, Table I
 # ("Results of the numerical simulations") and the text around it (terminal means of the noise-free OSC run,
-# scenario data); file /work/shared/seeds/000_5fd2c5aa0d90dd66.txt. Task 1 = end-effector position (x, y),
+# scenario data); the project's seed paper (not shipped in the repository). Task 1 = end-effector position (x, y),
 # task 2 = cart x. "Ratio" = |variance of HCC w/| / |variance of OSC w/| x 100 %. Sample size not stated.
 # ---------------------------------------------------------------------------------------------------------
 PAPER_SOURCE = (
     "Table I and section IV of 'Hierarchical Task-Space Optimal Covariance Control with Chance "
-    "Constraints' (seed paper, /work/shared/seeds/000_5fd2c5aa0d90dd66.txt)"
+    "Constraints' (the seed paper)"
 )
 PAPER_TABLE_I: dict[str, Any] = {
     "sdp": {
@@ -142,22 +142,6 @@ def _loadavg() -> list[float] | None:
         return None
 
 
-def _git_commit() -> str:
-    try:
-        here = Path(__file__).resolve().parent
-        sha = subprocess.run(
-            ["git", "rev-parse", "--short", "HEAD"], cwd=here, capture_output=True, text=True, timeout=10
-        ).stdout.strip()
-        dirty = subprocess.run(
-            ["git", "status", "--porcelain", "--untracked-files=no"],
-            cwd=here,
-            capture_output=True,
-            text=True,
-            timeout=10,
-        ).stdout.strip()
-        return sha + ("+dirty" if dirty else "") if sha else "unknown"
-    except (OSError, subprocess.SubprocessError):
-        return "unknown"
 
 
 # ============================================================================================ Table I cells
@@ -682,8 +666,11 @@ def write_paper_report(
             ``hcc-sf[...]``; failed runs are listed, not tabulated.
         metrics: :func:`hccbench.metrics.compute_metrics` output by label (None: computed here with
             ``reference="osc"``).
-        meta: Provenance and extras: ``command``, ``samples``, ``seed``, ``solver``, ``git``, ``wall_time``,
-            ``environment``, ``per_step`` (:func:`per_step_reading`), ``notes`` (list of str).
+        meta: Provenance and extras: ``command``, ``samples``, ``seed``, ``solver``, ``git`` (commit label),
+            ``git_state`` (:class:`hccbench.provenance.GitState` fields; a dirty one adds a banner), ``wall_time``,
+            ``provenance`` (:func:`hccbench.provenance.provenance`), ``per_step`` (:func:`per_step_reading`),
+            ``notes`` (list of str). Machine paths in the written files are made portable
+            (:func:`hccbench.provenance.portable_text`).
 
     Returns:
         The path of ``README.md``.
@@ -738,7 +725,7 @@ def write_paper_report(
                      f"`{st.noise_mode}`, chance `{chance_kind}` on `{st.hcc.get('chance_state', 'full')}` "
                      f"state, hierarchy `{st.hcc.get('hierarchy')}`, execution `{st.hcc.get('execution')}`"),
         ("SDP back-end", f"`{meta.get('solver', '')}`"),
-        ("git commit", f"`{meta.get('git', _git_commit())}`"),
+        ("git commit", f"`{meta.get('git') or provenance.git_state().label}`"),
         ("wall time of the whole run", fmt_num(meta.get("wall_time")) + " s"),
         ("1-min load average (start / end)", " / ".join(
             fmt_num(x[0], 3) if x else "–" for x in ((meta.get("loadavg") or {}).get(k) for k in ("start", "end"))
@@ -747,14 +734,21 @@ def write_paper_report(
                                  "bootstrap-percentile(-paired): 1000 resamples over runs, paired = same indices "
                                  "for HCC and OSC; clopper-pearson: of a fraction)"),
     ]
-    env = meta.get("environment")
-    if isinstance(env, dict):
-        hw = env.get("hardware") or env.get("cpu") or ""
-        if hw:
-            prov.append(("hardware", str(hw) if not isinstance(hw, dict) else ", ".join(
-                f"{k} {v}" for k, v in hw.items())))
+    mach = (meta.get("provenance") or {}).get("machine") or {}
+    if mach:
+        blas = mach.get("blas") or {}
+        kernel = f", kernel {blas['kernel']}" if blas.get("kernel") else ""
+        prov.append(("hardware", f"{mach.get('cpu', '?')}, {mach.get('logical_cores', '?')} logical cores, "
+                                 f"{mach.get('memory_gib', '?')} GiB; BLAS "
+                                 f"{blas.get('configuration') or blas.get('name', '?')}{kernel}"))
+    vers = (meta.get("provenance") or {}).get("versions") or {}
+    if vers:
+        prov.append(("versions", ", ".join(f"{k} {v}" for k, v in vers.items())))
     L += _md_table(["", ""], prov)
     L.append("")
+    banner = provenance.dirty_banner(provenance.GitState(**meta["git_state"])) if meta.get("git_state") else ""
+    if banner:
+        L += [banner, ""]
 
     # ---- Table I side by side
     L.append("## 1. Table I, cell by cell")
@@ -943,7 +937,8 @@ def write_paper_report(
         L.append("")
 
     readme = out / "README.md"
-    readme.write_text("\n".join(L) + "\n", encoding="utf-8")
+    # machine paths (a task file's in a loader message, a command's arguments) become portable on the way out
+    readme.write_text(provenance.portable_text("\n".join(L) + "\n"), encoding="utf-8")
     payload = {
         "source": PAPER_SOURCE,
         "samples": samples,
@@ -957,7 +952,8 @@ def write_paper_report(
         "per_step": meta.get("per_step"),
         "failed": [{"label": r.label, "status": r.status, "message": r.message} for r in failed],
     }
-    (out / "table1.json").write_text(json.dumps(_jsonable(payload), indent=1) + "\n", encoding="utf-8")
+    (out / "table1.json").write_text(json.dumps(provenance.portable(_jsonable(payload)), indent=1) + "\n",
+                                     encoding="utf-8")
     return readme
 
 
@@ -1195,6 +1191,12 @@ def paper_stack(task: str = "dipc_paper", horizon: int | None = None, chance: st
     return stack.with_overrides(**over) if over else stack
 
 
+def check_samples(samples: int) -> None:
+    """Raise :class:`UsageError` unless ``samples`` >= 2 (variances need two runs)."""
+    if samples < 2:
+        raise UsageError(f"--samples must be an integer >= 2 (variances need two runs), got {samples}")
+
+
 def run_paper(
     samples: int = 1000,
     seed: int = 0,
@@ -1222,8 +1224,7 @@ def run_paper(
     from hccbench.evaluate import evaluate
     from hccbench.scenario import build_scenario
 
-    if samples < 2:
-        raise UsageError(f"--samples must be an integer >= 2 (variances need two runs), got {samples}")
+    check_samples(samples)
     t0 = time.perf_counter()
     load0 = _loadavg()
     stack = stack if stack is not None else paper_stack()
@@ -1235,8 +1236,10 @@ def run_paper(
         requests.append(("hcc-sf", solver, {"hierarchy": "state"}))
     comp = evaluate(stack, seed, samples, requests, scenario=sc)
     runs = {r.label: r for r in comp.runs}
+    state = provenance.git_state()
     meta: dict[str, Any] = {"command": command, "samples": samples, "seed": seed, "solver": solver,
-                            "git": _git_commit(), "notes": []}
+                            "git": state.label, "git_state": {"commit": state.commit, "dirty": state.dirty,
+                                                              "changed": state.changed}, "notes": []}
     for r in comp.runs:
         if r.controller == "hcc-sf" and r.status != "ok":
             meta["notes"].append(f"`hcc-sf` did not produce a run (status `{r.status}`); its extra column is "
@@ -1246,12 +1249,7 @@ def run_paper(
             meta["per_step"] = per_step_reading(stack, solver)
         except HccbenchError as exc:  # pragma: no cover - reported, never fatal
             meta["notes"].append(f"per-step check failed: {exc}")
-    try:
-        from hccbench.report import environment
-
-        meta["environment"] = environment([solver])
-    except Exception as exc:  # noqa: BLE001 - provenance is optional
-        meta["notes"].append(f"environment not recorded: {type(exc).__name__}: {exc}")
+    meta["provenance"] = provenance.provenance(state=state)
     meta["wall_time"] = time.perf_counter() - t0
     meta["loadavg"] = {"start": load0, "end": _loadavg()}
     return PaperRun(sc, runs, comp.metrics, meta)
@@ -1310,19 +1308,32 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--no-per-step", action="store_true", help="skip the per-step noise (E12) check")
     p.add_argument("--save-runs", default=None, help="also pickle the runs there (to re-render without re-running)")
     p.add_argument("--from-runs", default=None, help="re-render the report from a --save-runs file (no runs)")
+    p.add_argument("--allow-dirty", action="store_true",
+                   help="write the report from a work tree with uncommitted changes (recorded as '+dirty', with a "
+                        "banner); without it a modified tree is refused")
     args = p.parse_args(argv)
     try:
         from hccbench.conic import make_solver
 
+        # a report names the commit that produced it: a modified tree is refused unless --allow-dirty (then the
+        # report says '+dirty' and carries a banner); checked after the arguments, before any work
+        state = provenance.git_state()
         if args.from_runs:
             pr = load_runs(args.from_runs)
+            provenance.require_clean(state, args.allow_dirty, "python -m hccbench.paper")
             pr.meta.setdefault("notes", []).append(
-                "Rendered from saved runs (`--from-runs`); the command above produced them."
+                f"Rendered from saved runs (`--from-runs`) at commit `{state.label}`; the command above produced "
+                f"them at `{pr.meta.get('git', 'unknown')}`."
             )
+            if state.dirty:
+                pr.meta["git_state"] = {"commit": state.commit, "dirty": True, "changed": state.changed}
         else:
             make_solver(args.solver)  # a bad back-end name fails here with the valid ones
             stack = paper_stack(args.task, args.horizon, args.chance)
+            check_samples(args.samples)
+            provenance.require_clean(state, args.allow_dirty, "python -m hccbench.paper")
             cmd = "python -m hccbench.paper " + " ".join(sys.argv[1:] if argv is None else list(argv))
+            cmd = provenance.portable_text(cmd)
             pr = run_paper(args.samples, args.seed, args.solver, stack=stack, include_sf=not args.no_sf,
                            per_step=not args.no_per_step, command=cmd.strip())
             if args.save_runs:

@@ -170,6 +170,38 @@ def _first_line_value(path: str, key: str) -> str | None:
     return None
 
 
+# get_corename of the OpenBLAS builds numpy ships (scipy-openblas, 64-bit interface) or a system one.
+_CORENAME_SYMBOLS = ("scipy_openblas_get_corename64_", "scipy_openblas_get_corename", "openblas_get_corename")
+
+
+def openblas_core() -> str | None:
+    """The OpenBLAS kernel in use (e.g. ``Haswell``, ``SkylakeX``), None when numpy's BLAS is not OpenBLAS.
+
+    A DYNAMIC_ARCH build picks its kernel at run time (``OPENBLAS_CORETYPE`` overrides it), so the build
+    configuration alone does not say which kernel produced a report's numbers.
+    """
+    import ctypes
+    import glob
+
+    try:
+        import numpy as np
+    except ImportError:
+        return None
+    base = Path(np.__file__).resolve().parent
+    for lib in sorted(glob.glob(str(base.parent / "numpy.libs" / "*openblas*"))):
+        try:
+            handle = ctypes.CDLL(lib)
+        except OSError:
+            continue
+        for name in _CORENAME_SYMBOLS:
+            fn = getattr(handle, name, None)
+            if fn is not None:
+                fn.restype = ctypes.c_char_p
+                core = fn()
+                return core.decode() if core else None
+    return None
+
+
 def blas() -> dict[str, Any]:
     """The BLAS numpy uses: name, version, build configuration and the kernel override in force (if any)."""
     out: dict[str, Any] = {}
@@ -183,6 +215,9 @@ def blas() -> dict[str, Any]:
             out["configuration"] = " ".join(str(b["openblas configuration"]).split())
     except Exception:  # noqa: BLE001 - older numpy without mode="dicts": leave it out
         pass
+    core = openblas_core()
+    if core:
+        out["kernel"] = core
     for var in ("OPENBLAS_CORETYPE", "OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
         if os.environ.get(var):
             out[var] = os.environ[var]

@@ -220,7 +220,7 @@ def test_rerender_from_saved_runs_gives_the_same_table(small, tmp_path) -> None:
     pr, out, _ = small
     pkl = paper.save_runs(tmp_path / "runs.pkl", pr)
     again = tmp_path / "again"
-    assert paper.main(["--from-runs", str(pkl), "--out", str(again)]) == 0
+    assert paper.main(["--from-runs", str(pkl), "--out", str(again), "--allow-dirty"]) == 0
     a = json.loads((out / "table1.json").read_text())["cells"]
     b = json.loads((again / "table1.json").read_text())["cells"]
     assert a == b

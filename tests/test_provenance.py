@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import platform
 import shutil
 import subprocess
@@ -116,3 +117,31 @@ def test_portable_walks_json_structures(tmp_path: Path):
     root = tmp_path / "r"
     doc = {"a": [f"{root}/x.py", {"k": f"{root}/y.py", "n": 3}], f"{root}/key": 1.5}
     assert provenance.portable(doc, root) == {"a": ["x.py", {"k": "y.py", "n": 3}], "key": 1.5}
+
+
+@needs_git
+def test_the_paper_generator_refuses_a_modified_checkout(tmp_path: Path, capsys):
+    """``python -m hccbench.paper`` on this checkout with an untracked file in it: one line, exit 2, no work."""
+    from hccbench import paper
+
+    st = provenance.git_state()
+    if st.root is None:
+        pytest.skip("hccbench is not running from a git checkout")
+    probe = st.root / f"untracked-probe-{os.getpid()}.txt"
+    probe.write_text("makes the tree dirty\n")
+    try:
+        rc = paper.main(["--samples", "5", "--horizon", "5", "--out", str(tmp_path / "out")])
+    finally:
+        probe.unlink()
+    err = capsys.readouterr().err.strip()
+    assert rc == 2 and "\n" not in err and "uncommitted changes" in err and "--allow-dirty" in err
+    if len(provenance.git_state().changed) < provenance.MAX_LISTED:
+        assert probe.name in err
+    assert not (tmp_path / "out").exists()  # refused before any run
+
+
+def test_blas_names_the_openblas_kernel_in_use():
+    b = provenance.blas()
+    if "openblas" not in str(b.get("name", "")).lower():
+        pytest.skip(f"numpy's BLAS is {b.get('name')!r}, not OpenBLAS")
+    assert isinstance(b.get("kernel"), str) and b["kernel"], b  # picked at run time by a DYNAMIC_ARCH build
