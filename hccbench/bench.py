@@ -6,7 +6,13 @@ Usage (the one documented command)::
     python -m hccbench.bench --summary  # only regenerate README.md from the existing JSON
 
 The benchmarks live in ``tests/benchmarks/bench_*.py`` (never collected by the normal test run). Timings are
-medians over rounds measured in one run on this machine; ratios are between rows of that same run.
+medians over rounds measured in one run on one machine; ratios are between rows of that same run.
+
+Committed reports name the commit that produced them: both commands refuse a work tree with uncommitted changes
+unless ``--allow-dirty`` is given (the report then says ``+dirty``). The JSON is made portable after the run
+(:func:`portable_document`: no host name, machine paths rewritten by :func:`hccbench.provenance.portable`, a
+``provenance`` block). A cost is stored and shown only for a row whose status is ``ok``: any other status stores
+``null`` and the summary shows "—" with the status.
 """
 
 from __future__ import annotations
@@ -22,6 +28,9 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from hccbench import provenance
+from hccbench.errors import HccbenchError
 
 ROOT = Path(__file__).resolve().parent.parent
 OUT = ROOT / "reports" / "benchmarks"
@@ -51,6 +60,29 @@ def run_benchmarks(out: Path, extra: list[str]) -> int:
     ]
     print("+", " ".join(cmd), flush=True)
     return subprocess.call(cmd, cwd=ROOT, env=env)
+
+
+def portable_document(data: dict[str, Any], state: provenance.GitState | None = None) -> dict[str, Any]:
+    """A pytest-benchmark JSON document made fit to commit.
+
+    Drops the host name (``machine_info.node``), rewrites machine paths in every string (profiles name files
+    under the repository and site-packages) and, when ``state`` is given (a fresh run), adds the
+    ``provenance`` block of :func:`hccbench.provenance.provenance` for that tree.
+    """
+    out = provenance.portable(data, ROOT)
+    out.get("machine_info", {}).pop("node", None)
+    if state is not None:
+        out["provenance"] = provenance.provenance(state=state)
+    return out
+
+
+def cost_cell(extra: dict[str, Any]) -> str:
+    """The "cost per task" cell of a row: its costs if its status is ``ok``, else "—" and the status."""
+    status = extra.get("status")
+    costs = extra.get("cost")
+    if status != "ok" or not costs:
+        return f"— ({status})"
+    return ", ".join(f"{c:.6g}" if isinstance(c, float) else "—" for c in costs)
 
 
 def _fmt(x: float) -> str:
@@ -87,6 +119,11 @@ def summarize(data: dict[str, Any]) -> str:
     """Markdown summary of a pytest-benchmark JSON document (targets, SDP tables, slopes, raw medians)."""
     mi = data.get("machine_info", {})
     cpu = mi.get("cpu", {})
+    prov = data.get("provenance") or {}
+    ci = data.get("commit_info") or {}
+    fallback = str(ci.get("id", "?"))[:7] + ("+dirty" if ci.get("dirty") else "")  # pytest-benchmark's own
+    commit = (prov.get("git") or {}).get("label") or fallback
+    kernel = ((prov.get("machine") or {}).get("blas") or {}).get("kernel", "?")
     lines = [
         "# hccbench benchmarks",
         "",
@@ -104,7 +141,9 @@ def summarize(data: dict[str, Any]) -> str:
         f"| CPU | {cpu.get('brand_raw', '?')} ({cpu.get('count', '?')} logical cores) |",
         f"| Python | {mi.get('python_implementation', '')} {mi.get('python_version', '')} |",
         f"| platform | {mi.get('system', platform.system())} {mi.get('release', '')} |",
+        f"| BLAS kernel | {kernel} |",
         "| threads | OMP/OPENBLAS/MKL_NUM_THREADS = 1 |",
+        f"| git commit | `{commit}` |",
     ]
     versions: dict[str, Any] = {}
     for b in data["benchmarks"]:
@@ -358,7 +397,7 @@ def sdp_section(data: dict[str, Any]) -> list[str]:
         "`model` = linearisation (and lifting for hcc) alone, `set-up` = everything in `prepare` but the "
         "back-end's solve (or the dual iterations), `solve` = the back-end's solve time summed over tasks and "
         "rounds. `x fastest` compares the medians of the cells of one case and horizon; costs are the exact "
-        "linear-model costs per task.",
+        'linear-model costs per task, shown only for status `ok` (any other status: "—" and the status).',
         "",
     ]
     cells: dict[tuple[str, int], list[dict]] = {}
@@ -377,7 +416,7 @@ def sdp_section(data: dict[str, Any]) -> list[str]:
         ]
         for b in sorted(bs, key=lambda b: b["stats"]["median"]):
             ei, st = b["extra_info"], b["stats"]
-            cost = ", ".join(f"{c:.6g}" if isinstance(c, float) else "-" for c in ei.get("cost") or [])
+            cost = cost_cell(ei)
             out.append(
                 f"| {ei['formulation']} | {ei.get('backend', '')} | {json.dumps(ei.get('settings') or {})} | "
                 f"{_secs(st['median'])} | {_secs(st['iqr'])} | {_secs(ei.get('wall_median', math.nan))} | "
@@ -500,18 +539,32 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--out", default=str(OUT), help="output folder (default reports/benchmarks)")
     ap.add_argument("--summary", action="store_true", help="only regenerate README.md from the JSON")
     ap.add_argument("-k", default=None, help="pytest -k expression to select benchmarks")
+    ap.add_argument(
+        "--allow-dirty",
+        action="store_true",
+        help="write from a work tree with uncommitted changes (recorded as '+dirty'); refused without it",
+    )
     args = ap.parse_args(argv)
     out = Path(args.out)
+    path = out / "benchmarks.json"
+    state = provenance.git_state()
+    try:
+        provenance.require_clean(state, args.allow_dirty, "python -m hccbench.bench")
+    except HccbenchError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
     if not args.summary:
         rc = run_benchmarks(out, ["-k", args.k] if args.k else [])
         if rc not in (0,):
             print(f"benchmarks exited with {rc}", file=sys.stderr)
-    path = out / "benchmarks.json"
+        if path.is_file():  # portable paths, no host name, the provenance of this run
+            doc = portable_document(json.loads(path.read_text()), state)
+            path.write_text(json.dumps(doc, indent=4) + "\n", encoding="utf-8")
     if not path.is_file():
         print(f"no {path}: run without --summary first", file=sys.stderr)
         return 2
     data = json.loads(path.read_text())
-    (out / "README.md").write_text(summarize(data), encoding="utf-8")
+    (out / "README.md").write_text(provenance.portable_text(summarize(data), ROOT), encoding="utf-8")
     print(f"wrote {out / 'README.md'}")
     return 0
 

@@ -32,7 +32,7 @@ from importlib import metadata
 
 import pytest
 
-from hccbench import registry
+from hccbench import provenance, registry
 from hccbench.conic import make_solver
 
 DEFAULT_FORMULATION = "hcc-fast"  # hccbench.suites: the fastest at equal cost (this benchmark's measurement)
@@ -133,7 +133,7 @@ def _profile(fn) -> str:
     text = out.getvalue()
     lines = [ln for ln in text.splitlines() if ln.strip()]
     start = next((i for i, ln in enumerate(lines) if ln.lstrip().startswith("ncalls")), 0)
-    return "\n".join(lines[start : start + 13])
+    return provenance.portable_text("\n".join(lines[start : start + 13]))
 
 
 def _run(benchmark, scenario, formulation, backend, case, horizon, rounds, role, warmup=0, settings=None, native=None):
@@ -154,6 +154,10 @@ def _run(benchmark, scenario, formulation, backend, case, horizon, rounds, role,
 
     res = benchmark.pedantic(call, rounds=rounds, iterations=1, warmup_rounds=warmup)
     parts = split(formulation, res.info)
+    if res.status != "ok":  # a failed or unchecked solve has no cost: null with its status, never a number
+        parts["cost"] = None
+        for t in parts["tasks"]:
+            t["objective"] = None
     total = benchmark.stats.stats.median  # the runner's timer: CPU seconds of this process (hccbench.bench)
     wall = float(statistics.median(walls[warmup:] or walls))
     benchmark.extra_info.update(
@@ -276,7 +280,7 @@ def test_arm_hcc(benchmark, get_scenario, case):
 # ---------------------------------------------------------------------------------------------- memory
 _MEM_SCRIPT = r"""
 import json, resource, sys, time
-from hccbench import registry
+from hccbench import provenance, registry
 from hccbench.conic import make_solver
 from hccbench.scenario import build_scenario
 from hccbench.taskfile import resolve_task
