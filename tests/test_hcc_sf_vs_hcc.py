@@ -15,9 +15,11 @@ import numpy as np
 import pytest
 from hccbench_solvers.clarabel_ import ACCURACY
 from test_hcc_sf import ur5_stack
+from test_riccati_dual import bound_price, sf_cost_rtol
 
 from hccbench.conic import make_solver
 from hccbench.hcc import lifting, sdp, sf
+from hccbench.hcc import riccati_dual as rd
 from hccbench.scenario import build_scenario
 from hccbench.taskfile import resolve_task
 
@@ -64,10 +66,15 @@ def both(request):
 
 
 def test_task1_same_optimal_cost(both):
-    _, _, _, _, res, h1, h2 = both
+    _, sc, model, tasks, res, h1, h2 = both
     J_sf = res.tasks[0].info["exact_cost"]
-    assert J_sf == pytest.approx(h1.tasks[0].objective, rel=1e-5)
-    assert J_sf == pytest.approx(h2.tasks[0].objective, rel=1e-5)  # task 1 does not depend on task 2
+    # hcc-sf's cost to its accept_tol x the bounds' price (tests/test_riccati_dual.py sf_cost_rtol, from the dual
+    # of the same task-1 problem); hcc's accepted point meets its bounds to 2 verify_tol, worth 2 verify_tol x price
+    fast = rd.solve_stack(model, tasks, sf.options_from_stack(sc))
+    price = bound_price(fast.tasks[0].info) / abs(fast.tasks[0].info["exact_cost"])
+    rtol = sf_cost_rtol(fast.tasks[0].info) + 2.0 * make_solver("clarabel").verify_tol["default"] * price
+    assert J_sf == pytest.approx(h1.tasks[0].objective, rel=rtol)
+    assert J_sf == pytest.approx(h2.tasks[0].objective, rel=rtol)  # task 1 does not depend on task 2
 
 
 def test_task1_same_predicted_covariances(both):

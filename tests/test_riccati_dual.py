@@ -59,6 +59,18 @@ def bound_price(info: dict) -> float:
     return (last["gap_rel"] - last["gap_backed_rel"]) * abs(last["cost"]) / last["backoff"]
 
 
+def sf_cost_rtol(fast_info: dict) -> float:
+    """Relative agreement of the dual's exact cost with hcc-sf's on one level.
+
+    The dual's cost is above the optimum by at most its certified ``dual_gap``. hcc-sf accepts a point whose exact
+    closed loop meets every bound to ``accept_tol`` (1e-4 relative, sf.SFOptions): a bound met only to ``δ`` moves
+    the optimum by ``δ Σ tr Λ`` (the price of the bounds, :func:`bound_price`), and no less than ``δ J`` is claimed
+    for the cost. Measured prices: DIPC N = 30 7 J and 14 J (task 1, 2), UR5 reach N = 10 0.5 J and 2.8 J.
+    """
+    price = bound_price(fast_info) / abs(fast_info["exact_cost"])
+    return fast_info["dual_gap"] + sf.SFOptions().accept_tol * max(1.0, price)
+
+
 @pytest.fixture(scope="module")
 def dipc10():
     return scenario("dipc_paper", 10)
@@ -175,7 +187,7 @@ def test_dipc_paper_same_optimum_as_the_sdp(dipc30):
     N = model.N
     for i, (a, b) in enumerate(zip(fast.tasks, sdp.tasks)):
         assert a.info["method"] == rd.DUAL
-        assert a.info["exact_cost"] == pytest.approx(b.info["exact_cost"], rel=1e-4)
+        assert a.info["exact_cost"] == pytest.approx(b.info["exact_cost"], rel=sf_cost_rtol(a.info))
         assert a.info["dual_value"] <= a.info["exact_cost"] * (1 + 1e-12)
         assert a.info["dual_gap"] < 1e-4
         assert a.info["dual_value"] <= b.info["objective"] * (1 + 1e-4)  # the SDP meets bounds to 1e-4 only
@@ -196,10 +208,14 @@ def test_arm_same_optimum_as_the_sdp_with_the_same_higher_gains():
     assert fast.status == "ok", fast.message
     clar = make_solver("clarabel")
     one = sf.solve_stack(model, tasks[:2], clar, opts, ntasks=1)
-    assert fast.tasks[0].info["exact_cost"] == pytest.approx(one.tasks[0].info["exact_cost"], rel=1e-4)
+    assert fast.tasks[0].info["exact_cost"] == pytest.approx(
+        one.tasks[0].info["exact_cost"], rel=sf_cost_rtol(fast.tasks[0].info)
+    )
     two = sf.solve_stack(model, tasks[:2], clar, opts, given={0: (fast.tasks[0].K, fast.tasks[0].v)})
     assert two.status == "ok", two.message
-    assert fast.tasks[1].info["exact_cost"] == pytest.approx(two.tasks[1].info["exact_cost"], rel=1e-4)
+    assert fast.tasks[1].info["exact_cost"] == pytest.approx(
+        two.tasks[1].info["exact_cost"], rel=sf_cost_rtol(fast.tasks[1].info)
+    )
     assert fast.tasks[1].info["dual_value"] <= two.tasks[1].info["objective"] * (1 + 1e-4)
 
 
