@@ -123,7 +123,7 @@ def summarize(data: dict[str, Any]) -> str:
     ci = data.get("commit_info") or {}
     fallback = str(ci.get("id", "?"))[:7] + ("+dirty" if ci.get("dirty") else "")  # pytest-benchmark's own
     commit = (prov.get("git") or {}).get("label") or fallback
-    kernel = ((prov.get("machine") or {}).get("blas") or {}).get("kernel", "?")
+    kernel = ((prov.get("machine") or {}).get("blas") or {}).get("kernel", "not recorded")
     lines = [
         "# hccbench benchmarks",
         "",
