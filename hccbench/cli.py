@@ -160,6 +160,8 @@ def validate_run_names(args: argparse.Namespace) -> None:
         registry.check_name("controllers", c)
     for s in args.solver or []:
         registry.check_name("solvers", s.partition(":")[0])
+    if os.path.exists(args.out) and not os.path.isdir(args.out):
+        raise UsageError(f"--out '{args.out}' is a file, not a directory")
     if args.scheduler and args.executor != "dask":
         raise UsageError(f"--scheduler {args.scheduler} needs --executor dask (the local executor has no scheduler)")
     parse_set(args.set or [])

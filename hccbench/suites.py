@@ -11,10 +11,10 @@ Suites are registered like every other plugin, in the entry-point group ``hccben
 ``scaling`` from :mod:`hccbench.scaling`), so this module never imports a study and a study imports this one.
 
 **One name, one experiment.** A task runs at the horizon in its file whether it is named (``--task
-panda_reach``) or given by path (``--task tasks/panda_reach.toml``: a path to the file of a task the suite
-contains selects that entry). Only ``--horizon N`` and suites whose subject is the horizon (``scaling``) change
-it, and every such override is printed (a note) and stored (the stack's configuration and
-:attr:`ComparisonPlan.file_horizon`).
+panda_reach``) or given by path (``--task tasks/panda_reach.toml``: a path to a registered task's file, or to a
+file of the same name and bytes, is that task and selects its suite entry). Only ``--horizon N`` and suites whose
+subject is the horizon (``scaling``) change it, and every such override is printed (a note) and stored (the
+stack's configuration and :attr:`ComparisonPlan.file_horizon`).
 
 CLI filters (:class:`Filters`) narrow or override a suite:
 
@@ -58,11 +58,16 @@ __all__ = [  # the labels are re-exported: studies build their cells with them
     "Filters",
     "Suite",
     "SuiteEntry",
+    "all_robots_suite",
     "cell_label",
+    "default_suite",
     "describe",
     "expand",
     "get_suite",
+    "paper_suite",
+    "smoke_suite",
     "suite_names",
+    "summary",
 ]
 
 DEFAULT_SOLVER = "clarabel"  # docs/method.md 8.1

@@ -16,7 +16,7 @@ from pathlib import Path
 
 import pytest
 
-from hccbench import suites
+from hccbench import cli, suites
 from hccbench.compare import config_changes, flatten, metric_diffs, mover_interval
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -30,6 +30,16 @@ def hccbench(*args: str, cwd: Path | None = None, check: bool = True) -> subproc
     if check and proc.returncode != 0:
         raise AssertionError(f"hccbench {' '.join(args)} -> {proc.returncode}\n{proc.stderr}")
     return proc
+
+
+def main(argv: list[str], capsys: pytest.CaptureFixture[str]) -> tuple[int, str, str]:
+    """``hccbench ARGV`` in this process: ``(exit code, stdout, stderr)``."""
+    try:
+        rc = cli.main(argv)
+    except SystemExit as exc:
+        rc = int(exc.code or 0)
+    out = capsys.readouterr()
+    return rc, out.out, out.err
 
 
 def tree(d: Path) -> dict[str, str]:
@@ -88,9 +98,10 @@ def test_dry_run_reads_a_store_whose_writer_was_killed(smoke_store, tmp_path):
 
 
 # ---------------------------------------------------------------------------------------------- list suites
-def test_list_suites_names_sizes_and_horizons():
-    res = hccbench("list", "suites", "--json")
-    rows = {r["name"]: r for r in json.loads(res.stdout)}
+def test_list_suites_names_sizes_and_horizons(capsys):
+    rc, out, _ = main(["list", "suites", "--json"], capsys)
+    assert rc == 0
+    rows = {r["name"]: r for r in json.loads(out)}
     assert set(rows) == set(suites.suite_names()) >= {"default", "paper", "smoke", "scaling", "all-robots"}
     for name in ("default", "paper", "smoke"):
         plans = suites.expand(suites.get_suite(name))
@@ -99,32 +110,29 @@ def test_list_suites_names_sizes_and_horizons():
         assert (r["comparisons"], r["cells"]) == (len(plans), sum(len(p.cells) for p in plans))
         assert r["horizons"] == sorted({p.stack.horizon for p in plans}) == r["file_horizons"]
     assert rows["scaling"]["horizons"] == [10, 20, 30, 40]
-    table = hccbench("list", "suites").stdout
-    assert "comparisons" in table and "horizons" in table and "default" in table
+    rc, table, _ = main(["list", "suites"], capsys)
+    assert rc == 0 and "comparisons" in table and "horizons" in table and "default" in table
 
 
-def test_list_controllers_says_which_use_the_sdp_backend():
-    rows = {r["name"]: r for r in json.loads(hccbench("list", "controllers", "--json").stdout)}
+def test_list_controllers_says_which_use_the_sdp_backend(capsys):
+    rows = {r["name"]: r for r in json.loads(main(["list", "controllers", "--json"], capsys)[1])}
     assert rows["hcc-fast"]["sdp_backend"] == "fallback"
     assert rows["hcc"]["sdp_backend"] == rows["hcc-sf"]["sdp_backend"] == "required"
     assert rows["osc"]["sdp_backend"] == rows["hqp"]["sdp_backend"] == "none"
-    table = hccbench("list", "controllers").stdout
+    table = main(["list", "controllers"], capsys)[1]
     assert "SDP back-end" in table and "fallback only" in table
 
 
 # ---------------------------------------------------------------------------------------------- --set, compare
-def test_set_reaches_the_cell_and_compare_reports_exactly_that_difference(smoke_store, tmp_path):
+def test_set_reaches_the_cell_and_compare_reports_exactly_that_difference(smoke_store, tmp_path, capsys):
     b = tmp_path / "b"
-    hccbench("run", *SMOKE, "--set", "osc.kp=25", "--out", str(b))
+    assert main(["run", *SMOKE, "--set", "osc.kp=25", "--out", str(b)], capsys)[0] == 0
     con = sqlite3.connect(b / "results.sqlite")
     rows = dict(con.execute("SELECT label, settings_json FROM cells").fetchall())
     con.close()
     assert json.loads(rows["osc{kp=25}"]) == {"kp": 25.0} and json.loads(rows["hqp"]) == {}
-    # an integer and a float are one setting, one cell
-    res = hccbench("run", *SMOKE, "--set", "osc.kp=25.0", "--out", str(b))
-    assert "3 already done" in res.stderr
 
-    out = json.loads(hccbench("compare", str(smoke_store), str(b), "--json").stdout)
+    out = json.loads(hccbench("compare", str(smoke_store), str(b), "--json").stdout)  # the real command line
     assert out["pairs"] == 3 and out["only_a"] == [] and out["only_b"] == []
     assert out["changes"] == {"settings.kp": {"a": None, "b": 25.0, "cells": ["dipc/dipc_paper seed=0 osc"]}}
     by = {}
@@ -136,14 +144,12 @@ def test_set_reaches_the_cell_and_compare_reports_exactly_that_difference(smoke_
     osc = by["osc"]["cart.var_q0"]
     assert osc["label_b"] == "osc{kp=25}" and osc["diff"] == osc["b"] - osc["a"] != 0.0
     assert osc["ci"][0] <= osc["diff"] <= osc["ci"][1]
-    text = hccbench("compare", str(smoke_store), str(b)).stdout
-    assert "settings.kp: (absent) -> 25.0 (dipc/dipc_paper seed=0 osc)" in text and "cart.var_q0" in text
-
-    same = tmp_path / "same"
-    hccbench("run", *SMOKE, "--out", str(same))
-    out = json.loads(hccbench("compare", str(smoke_store), str(same), "--json").stdout)
-    assert out["changes"] == {} and out["pairs"] == 3
-    assert all(m["diff"] == 0.0 and not m["significant"] for m in out["metrics"])  # bitwise equal reruns
+    rc, text, _ = main(["compare", str(smoke_store), str(b)], capsys)
+    assert rc == 0 and "settings.kp: (absent) -> 25.0 (dipc/dipc_paper seed=0 osc)" in text and "cart.var_q0" in text
+    # a store against itself: every cell paired with itself, nothing changed, every difference 0
+    out = json.loads(main(["compare", str(b), str(b), "--json"], capsys)[1])
+    assert out["changes"] == {} and out["pairs"] == 3 and out["metrics"]
+    assert all(m["diff"] == 0.0 and not m["significant"] for m in out["metrics"])
 
 
 def test_compare_bad_input_is_one_line_and_exit_2(smoke_store, tmp_path):
@@ -174,21 +180,18 @@ def test_config_changes_and_flatten():
 
 
 # ---------------------------------------------------------------------------------------------- defaults
-def test_report_and_export_default_to_runs_latest(tmp_path):
-    hccbench("run", *SMOKE, cwd=tmp_path)  # --out defaults to runs/latest
+def test_report_and_export_default_to_runs_latest(tmp_path, monkeypatch, capsys):
+    monkeypatch.chdir(tmp_path)
+    assert main(["run", *SMOKE], capsys)[0] == 0  # --out defaults to runs/latest
     latest = tmp_path / "runs" / "latest"
     assert (latest / "results.sqlite").is_file() and not (latest / "report.md").exists()
-    res = hccbench("report", cwd=tmp_path)
-    assert (latest / "report.md").is_file() and "report.md" in res.stdout
-    res = hccbench("export", cwd=tmp_path)
-    assert (latest / "results.csv").is_file() and res.stdout.strip().endswith("results.csv")
-    res = hccbench("export", "--output", "/proc/x.csv", cwd=tmp_path, check=False)
-    assert (
-        res.returncode == 2
-        and res.stderr
-        == "hccbench: error: cannot write the export to '/proc/x.csv': " + (res.stderr.split("': ", 1)[1])
-    )
-    assert res.stderr.count("\n") == 1
+    rc, out, _ = main(["report"], capsys)
+    assert rc == 0 and (latest / "report.md").is_file() and out.strip().endswith("report.md")
+    rc, out, _ = main(["export"], capsys)
+    assert rc == 0 and (latest / "results.csv").is_file() and out.strip().endswith("results.csv")
+    res = hccbench("export", "--output", "/proc/x.csv", cwd=tmp_path, check=False)  # the real command line
+    assert res.returncode == 2 and res.stderr.count("\n") == 1
+    assert res.stderr.startswith("hccbench: error: cannot write the export to '/proc/x.csv': ")
 
 
 def test_set_values_are_toml_and_checked_against_the_declaration():

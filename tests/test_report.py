@@ -31,7 +31,7 @@ def sweep(tmp_path_factory) -> Path:
     common = ["--task", "dipc_paper", "--horizon", "6", "--samples", "8", "--seeds", "0,1", "--out", str(out)]
     common += ["--plain", "--no-report", "--jobs", "2"]
     _run("run", *common, "--controller", "osc,hqp,hcc", "--record")
-    _run("run", *common, "--controller", "hcc", "--sdp-time-limit", "1e-6", "--no-record")
+    _run("run", *common, "--controller", "hcc", "--sdp-time-limit", "1e-6", "--no-record", "--allow-failures")
     return out
 
 
