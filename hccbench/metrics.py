@@ -59,8 +59,10 @@ controllers with the SAME indices (common random numbers make them paired).
 
 from __future__ import annotations
 
+import math
 import zlib
 from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -333,6 +335,123 @@ def _chance_setup(scenario: Scenario) -> tuple[list[float], bool]:
     return radii, position
 
 
+def _moments_boot(pos: np.ndarray, idx: np.ndarray | None) -> tuple[np.ndarray | None, np.ndarray | None]:
+    """Resampled means (B, n_i) and unbiased covariances (B, n_i, n_i) of positions (S', n_i) at ``idx``."""
+    if idx is None:
+        return None, None
+    xb = pos[idx]  # (B, S', n_i)
+    mb = xb.mean(axis=1)  # (B, n_i) resampled means
+    db = xb - mb[:, None, :]
+    return mb, np.einsum("bsi,bsj->bij", db, db) / (pos.shape[0] - 1)
+
+
+def _boot(reps: np.ndarray | None, level: float) -> Any:
+    """Percentile interval(s) of bootstrap replicates (B,) or (B, p), JSON-ready."""
+    if reps is None:
+        return None
+    ci = percentile_interval(reps, level)
+    if ci is None:
+        return None
+    return _pair(ci) if ci.ndim == 1 else [_pair(c) for c in ci]
+
+
+def _position_metrics(
+    out: _Out,
+    t: str,
+    axes: list[str],
+    pos: np.ndarray,
+    goal: np.ndarray,
+    target: np.ndarray | None,
+    mb: np.ndarray | None,
+    level: float,
+) -> None:
+    """``<t>.mean_<a>``, ``<t>.l2_goal``, ``<t>.l2_target`` and ``<t>.var_<a>`` of terminal positions (S', n_i)."""
+    Su, ni = pos.shape
+    mu = terminal_mean(pos) if Su else np.full(ni, np.nan)
+    for a, ax in enumerate(axes):
+        out.put(f"{t}.mean_{ax}", _f(mu[a]), _pair(t_interval(pos[:, a], level)), CI_T)
+    for key, ref in (("l2_goal", goal), ("l2_target", target)):
+        if ref is None:
+            out.put(f"{t}.{key}", None, None, CI_BOOT)
+            continue
+        out.put(
+            f"{t}.{key}",
+            _f(np.linalg.norm(mu - ref)) if Su else None,
+            _boot(None if mb is None else np.linalg.norm(mb - ref, axis=-1), level),
+            CI_BOOT,
+        )
+    var = unbiased_variance(pos) if Su >= 2 else np.full(ni, np.nan)
+    for a, ax in enumerate(axes):
+        out.put(f"{t}.var_{ax}", _f(var[a]), _pair(chi2_interval(pos[:, a], level)), CI_CHI2)
+
+
+def _covariance_metrics(
+    out: _Out, t: str, pos: np.ndarray, sig: np.ndarray, Cb: np.ndarray | None, level: float
+) -> np.ndarray | None:
+    """``<t>.cov_eig``, ``.cov_eig_max``, ``.cov_ok`` and ``.promise`` = ``λ_max(Σ̂_{i,N}, Σ^d_i)``.
+
+    Returns:
+        ``Σ̂_{i,N}``, or None with fewer than two runs (then every key is None).
+    """
+    if pos.shape[0] >= 2 and Cb is not None:
+        cov = unbiased_covariance(pos)
+        eig = covariance_excess_eigs(cov, sig)
+        eig_b = covariance_excess_eigs(Cb, sig)  # (B, n_i) ascending
+        out.put(f"{t}.cov_eig", [float(v) for v in eig], _boot(eig_b, level), CI_BOOT)
+        out.put(f"{t}.cov_eig_max", _f(eig[-1]), _boot(eig_b[:, -1], level), CI_BOOT)
+        out.put(f"{t}.cov_ok", bool(eig[-1] <= 0.0))
+        out.put(
+            f"{t}.promise",
+            _f(largest_generalized_eig(cov, sig)),
+            _boot(largest_generalized_eig(Cb, sig), level),
+            CI_BOOT,
+        )
+        return cov
+    out.put(f"{t}.cov_eig", None, None, CI_BOOT)
+    out.put(f"{t}.cov_eig_max", None, None, CI_BOOT)
+    out.put(f"{t}.cov_ok", None)
+    out.put(f"{t}.promise", None, None, CI_BOOT)
+    return None
+
+
+def _chance_metrics(out: _Out, t: str, frac: np.ndarray | None, n: int, eta: float, eps: float, level: float) -> None:
+    """``<t>.chance*`` from per-stage satisfactions ``frac`` (stages 1..N) over ``n`` runs (None: no runs)."""
+    if frac is not None and n:
+        k_min = int(np.argmin(frac))
+        fmin = float(frac[k_min])
+        cp = clopper_pearson(int(round(fmin * n)), n, level)
+        out.put(f"{t}.chance", [float(v) for v in frac])
+        out.put(f"{t}.chance_min", fmin, _pair(cp), CI_CP)
+        out.put(f"{t}.chance_min_stage", k_min + 1)
+        out.put(f"{t}.chance_ok", bool(fmin >= eta))
+    else:
+        out.put(f"{t}.chance", None)
+        out.put(f"{t}.chance_min", None, None, CI_CP)
+        out.put(f"{t}.chance_min_stage", None)
+        out.put(f"{t}.chance_ok", None)
+    out.put(f"{t}.chance_eta", float(eta))
+    out.put(f"{t}.chance_eps", float(eps))
+
+
+def _hierarchy_metrics(out: _Out, names: list[str], errors: list[np.ndarray] | None, level: float) -> None:
+    """``hv_frac``, ``hv_mean`` and ``hv_diff`` for every priority pair k < i (None without runs or targets)."""
+    for k in range(len(names)):
+        for i in range(k + 1, len(names)):
+            key = f"{names[k]}>{names[i]}"
+            n = 0 if errors is None else errors[k].shape[0]
+            if errors is not None and n:
+                frac, ind = hierarchy_violation(errors[k], errors[i])
+                cnt = int((errors[k] > errors[i]).sum())
+                out.put(f"hv_frac.{key}", frac, _pair(clopper_pearson(cnt, n, level)), CI_CP)
+                out.put(f"hv_mean.{key}", ind)
+                diff = errors[k] - errors[i]
+                out.put(f"hv_diff.{key}", _f(diff.mean()), _pair(t_interval(diff, level)), CI_T)
+            else:
+                out.put(f"hv_frac.{key}", None, None, CI_CP)
+                out.put(f"hv_mean.{key}", None)
+                out.put(f"hv_diff.{key}", None, None, CI_T)
+
+
 def run_metrics(
     scenario: Scenario,
     run: ControllerRun,
@@ -367,11 +486,7 @@ def run_metrics(
     out.put("used", Su)
     out.put("diverged", S - Su)
     out.put("diverged_frac", _f((S - Su) / S), _pair(clopper_pearson(S - Su, S, level)), CI_CP)
-    clips = clip_counts(ro.clipped)
-    out.put("clip_events", int(clips.sum()))
-    out.put("clip_runs", int((clips > 0).sum()))
-    out.put("clip_mean", _f(clips.mean()), _pair(t_interval(clips, level)), CI_T)
-    out.put("clip_max", int(clips.max(initial=0)))
+    _clip_metrics(out, clip_counts(ro.clipped), level)
     if "qp_failures" in run.info:
         out.put("qp_failures", int(run.info["qp_failures"]))
 
@@ -388,93 +503,24 @@ def run_metrics(
         xs = states[i][used]  # (S', N+1, d_i)
         pos = xs[:, -1, :ni]  # (S', n_i)
         # one set of resampled runs per (label, task), shared by this task's bootstrap statistics
-        mb = Cb = None
-        if Su >= 2:
-            idx = _rng(seed, label, t).integers(0, Su, size=(n_boot, Su))
-            xb = pos[idx]  # (B, S', n_i)
-            mb = xb.mean(axis=1)  # (B, n_i) resampled means
-            db = xb - mb[:, None, :]
-            Cb = np.einsum("bsi,bsj->bij", db, db) / (Su - 1)  # (B, n_i, n_i) resampled covariances
-
-        def boot(reps: np.ndarray | None) -> Any:
-            """Percentile interval(s) of bootstrap replicates (B,) or (B, p), JSON-ready."""
-            if reps is None:
-                return None
-            ci = percentile_interval(reps, level)
-            if ci is None:
-                return None
-            return _pair(ci) if ci.ndim == 1 else [_pair(c) for c in ci]
-
-        if Su == 0:
-            mu = np.full(ni, np.nan)
-        else:
-            mu = terminal_mean(pos)
-        for a, ax in enumerate(axes):
-            out.put(f"{t}.mean_{ax}", _f(mu[a]), _pair(t_interval(pos[:, a], level)), CI_T)
-        goal, target = task.goal, targets[i]
-        out.put(
-            f"{t}.l2_goal",
-            _f(np.linalg.norm(mu - goal)) if Su else None,
-            boot(None if mb is None else np.linalg.norm(mb - goal, axis=-1)),
-            CI_BOOT,
-        )
-        out.put(
-            f"{t}.l2_target",
-            _f(np.linalg.norm(mu - target)) if Su else None,
-            boot(None if mb is None else np.linalg.norm(mb - target, axis=-1)),
-            CI_BOOT,
-        )
-        var = unbiased_variance(pos) if Su >= 2 else np.full(ni, np.nan)
-        for a, ax in enumerate(axes):
-            out.put(f"{t}.var_{ax}", _f(var[a]), _pair(chi2_interval(pos[:, a], level)), CI_CHI2)
+        idx = _rng(seed, label, t).integers(0, Su, size=(n_boot, Su)) if Su >= 2 else None
+        mb, Cb = _moments_boot(pos, idx)
+        _position_metrics(out, t, axes, pos, task.goal, targets[i], mb, level)
 
         if with_ratio:
             _ratio(out, t, ni, axes, run, ref if ref_ok else None, states[i], ref_states, i, n_boot, seed, level)
 
-        e = normalised_errors(pos, target, task.sigma_d) if Su else np.zeros(0)
+        e = normalised_errors(pos, targets[i], task.sigma_d) if Su else np.zeros(0)
         errors.append(e)
         out.put(f"{t}.e_mean", _f(e.mean()) if Su else None, _pair(t_interval(e, level)), CI_T)
 
         # chance constraints, stages 1..N
         sel = xs[..., :ni] if position_only else xs
-        eps = radii[i]
-        if Su:
-            frac = chance_satisfaction(sel, eps)[1:]
-            k_min = int(np.argmin(frac))
-            fmin = float(frac[k_min])
-            cp = clopper_pearson(int(round(fmin * Su)), Su, level)
-            out.put(f"{t}.chance", [float(v) for v in frac])
-            out.put(f"{t}.chance_min", fmin, _pair(cp), CI_CP)
-            out.put(f"{t}.chance_min_stage", k_min + 1)
-            out.put(f"{t}.chance_ok", bool(fmin >= task.eta))
-        else:
-            out.put(f"{t}.chance", None)
-            out.put(f"{t}.chance_min", None, None, CI_CP)
-            out.put(f"{t}.chance_min_stage", None)
-            out.put(f"{t}.chance_ok", None)
-        out.put(f"{t}.chance_eta", float(task.eta))
-        out.put(f"{t}.chance_eps", float(eps))
+        frac = chance_satisfaction(sel, radii[i])[1:] if Su else None
+        _chance_metrics(out, t, frac, Su, task.eta, radii[i], level)
 
         # terminal covariance against the bound, promise kept
-        sig = task.sigma_d
-        if Su >= 2 and Cb is not None:
-            cov = unbiased_covariance(pos)
-            eig = covariance_excess_eigs(cov, sig)
-            eig_b = covariance_excess_eigs(Cb, sig)  # (B, n_i) ascending
-            out.put(f"{t}.cov_eig", [float(v) for v in eig], boot(eig_b), CI_BOOT)
-            out.put(f"{t}.cov_eig_max", _f(eig[-1]), boot(eig_b[:, -1]), CI_BOOT)
-            out.put(f"{t}.cov_ok", bool(eig[-1] <= 0.0))
-            out.put(
-                f"{t}.promise",
-                _f(largest_generalized_eig(cov, sig)),
-                boot(largest_generalized_eig(Cb, sig)),
-                CI_BOOT,
-            )
-        else:
-            out.put(f"{t}.cov_eig", None, None, CI_BOOT)
-            out.put(f"{t}.cov_eig_max", None, None, CI_BOOT)
-            out.put(f"{t}.cov_ok", None)
-            out.put(f"{t}.promise", None, None, CI_BOOT)
+        _covariance_metrics(out, t, pos, task.sigma_d, Cb, level)
 
         pred = run.predictions.get(t)
         if pred is not None:
@@ -484,43 +530,42 @@ def run_metrics(
             for a, ax in enumerate(axes):
                 out.put(f"{t}.pred_mean_{ax}", _f(pm[a]))
                 out.put(f"{t}.pred_var_{ax}", _f(pc[a, a]))
-            out.put(f"{t}.pred_promise", _f(largest_generalized_eig(pc, sig)))
-            try:
-                np.linalg.cholesky(pc)
-                pc_ok = True
-            except np.linalg.LinAlgError:
-                pc_ok = False
-            if pc_ok and Su >= 2 and Cb is not None:
-                out.put(
-                    f"{t}.promise_pred",
-                    _f(largest_generalized_eig(unbiased_covariance(pos), pc)),
-                    boot(largest_generalized_eig(Cb, pc)),
-                    CI_BOOT,
-                )
-            else:
-                out.put(f"{t}.promise_pred", None, None, CI_BOOT)
+            out.put(f"{t}.pred_promise", _f(largest_generalized_eig(pc, task.sigma_d)))
+            _promise_pred(out, t, pos, pc, Cb, level)
 
     # hierarchy violation for every priority pair k < i
-    names = [t.name for t in st.tasks]
-    for k in range(len(names)):
-        for i in range(k + 1, len(names)):
-            key = f"{names[k]}>{names[i]}"
-            if Su:
-                frac, ind = hierarchy_violation(errors[k], errors[i])
-                cnt = int((errors[k] > errors[i]).sum())
-                out.put(f"hv_frac.{key}", frac, _pair(clopper_pearson(cnt, Su, level)), CI_CP)
-                out.put(f"hv_mean.{key}", ind)
-                diff = errors[k] - errors[i]
-                out.put(f"hv_diff.{key}", _f(diff.mean()), _pair(t_interval(diff, level)), CI_T)
-            else:
-                out.put(f"hv_frac.{key}", None, None, CI_CP)
-                out.put(f"hv_mean.{key}", None)
-                out.put(f"hv_diff.{key}", None, None, CI_T)
+    _hierarchy_metrics(out, [t.name for t in st.tasks], errors, level)
 
     out.put("ci_level", float(level))
     out.put("n_boot", int(n_boot))
     out.put("boot_seed", int(seed))
     return out.d
+
+
+def _promise_pred(out: _Out, t: str, pos: np.ndarray, pc: np.ndarray, Cb: np.ndarray | None, level: float) -> None:
+    """``<t>.promise_pred = λ_max(Σ̂_{i,N}, Σ^pred_{i,N})`` (None unless Σ^pred is positive definite, S' ≥ 2)."""
+    try:
+        np.linalg.cholesky(pc)
+        pc_ok = True
+    except np.linalg.LinAlgError:
+        pc_ok = False
+    if pc_ok and pos.shape[0] >= 2 and Cb is not None:
+        out.put(
+            f"{t}.promise_pred",
+            _f(largest_generalized_eig(unbiased_covariance(pos), pc)),
+            _boot(largest_generalized_eig(Cb, pc), level),
+            CI_BOOT,
+        )
+    else:
+        out.put(f"{t}.promise_pred", None, None, CI_BOOT)
+
+
+def _clip_metrics(out: _Out, clips: np.ndarray, level: float) -> None:
+    """``clip_events``, ``clip_runs``, ``clip_mean``, ``clip_max`` from clipped components per run (S,)."""
+    out.put("clip_events", int(clips.sum()))
+    out.put("clip_runs", int((clips > 0).sum()))
+    out.put("clip_mean", _f(clips.mean()), _pair(t_interval(clips, level)), CI_T)
+    out.put("clip_max", int(clips.max(initial=0)))
 
 
 def _ratio(
@@ -549,7 +594,23 @@ def _ratio(
     rng = _rng(seed, run.label, ref.label, t, "ratio")
     if a_used.shape == b_used.shape:
         both = a_used & b_used
-        pa, pb = a_pos[both], b_pos[both]
+        _ratio_of_positions(out, keys, a_pos[both], b_pos[both], True, rng, n_boot, level)
+    else:  # no common random numbers: independent resampling of the two runs
+        _ratio_of_positions(out, keys, a_pos[a_used], b_pos[b_used], False, rng, n_boot, level)
+
+
+def _ratio_of_positions(
+    out: _Out,
+    keys: list[str],
+    pa: np.ndarray,
+    pb: np.ndarray,
+    paired: bool,
+    rng: np.random.Generator,
+    n_boot: int,
+    level: float,
+) -> None:
+    """``100 · var(pa) / var(pb)`` per axis with a paired (same rows) or independent percentile bootstrap."""
+    if paired:
         n = pa.shape[0]
         point = variance_ratio_percent(unbiased_variance(pa), unbiased_variance(pb)) if n >= 2 else None
         ci = bootstrap_interval(
@@ -560,8 +621,7 @@ def _ratio(
             level,
         )
         method = CI_BOOT_PAIRED
-    else:  # no common random numbers: independent resampling of the two runs
-        pa, pb = a_pos[a_used], b_pos[b_used]
+    else:
         na, nb = pa.shape[0], pb.shape[0]
         point = variance_ratio_percent(unbiased_variance(pa), unbiased_variance(pb)) if min(na, nb) >= 2 else None
         ci = None
@@ -601,3 +661,196 @@ def compute_metrics(
     return {
         label: run_metrics(scenario, run, ref, reference is not None, n_boot, seed) for label, run in by_label.items()
     }
+
+
+# ============================================================================================ pooled over seeds
+@dataclass(frozen=True)
+class PoolTask:
+    """What the pooled statistics need of one task (read from a stored stack configuration).
+
+    Attributes:
+        name: Task name.
+        axes: Axis names (:func:`axis_names`).
+        goal: ``ϑ^goal_i`` (n_i,).
+        sigma_d: ``Σ^d_i`` (n_i, n_i).
+        eta: Chance level ``η_i``.
+    """
+
+    name: str
+    axes: tuple[str, ...]
+    goal: np.ndarray
+    sigma_d: np.ndarray
+    eta: float
+
+
+@dataclass(frozen=True)
+class PoolCell:
+    """One seed's stored result of one controller.
+
+    Attributes:
+        metrics: The cell's stored metrics (:func:`run_metrics`).
+        terminal: Per task, the (S', n_i) terminal positions of the runs that did not diverge, in run order.
+        clipped: (S, N) clipped torque components per run and stage, or None when not stored.
+        predicted: Per task, the linear model's terminal task-state covariance (d_i, d_i) (HCC variants).
+    """
+
+    metrics: Mapping[str, Any]
+    terminal: Mapping[str, np.ndarray]
+    clipped: np.ndarray | None = None
+    predicted: Mapping[str, np.ndarray] = field(default_factory=dict)
+
+
+def _stack_rows(cells: Sequence[PoolCell], task: str, n: int) -> np.ndarray:
+    rows = [np.asarray(c.terminal.get(task, np.zeros((0, n))), dtype=float).reshape(-1, n) for c in cells]
+    return np.concatenate(rows, axis=0) if rows else np.zeros((0, n))
+
+
+def _pooled_chance(cells: Sequence[PoolCell], t: str) -> tuple[np.ndarray | None, int]:
+    """Per-stage satisfaction pooled over seeds, ``Σ_s S'_s p̂_{s,τ} / Σ_s S'_s``, and ``Σ_s S'_s``."""
+    lists = [(c.metrics.get(f"{t}.chance"), int(c.metrics.get("used") or 0)) for c in cells]
+    if not lists or any(v is None or n == 0 for v, n in lists) or len({len(v) for v, _ in lists}) != 1:
+        return None, 0
+    n = sum(k for _, k in lists)
+    return np.sum([np.asarray(v, dtype=float) * k for v, k in lists], axis=0) / n, n
+
+
+def _trace_ratio(
+    out: _Out,
+    key: str,
+    pa: np.ndarray,
+    pb: np.ndarray,
+    paired: bool,
+    rng: np.random.Generator,
+    n_boot: int,
+    level: float,
+) -> None:
+    """``100 · tr Σ̂(pa) / tr Σ̂(pb)`` (%) with a paired or independent percentile bootstrap interval."""
+
+    def tr(x: np.ndarray, axis: int) -> np.ndarray:
+        return x.var(axis=axis, ddof=1).sum(axis=-1)
+
+    na, nb = pa.shape[0], pb.shape[0]
+    if min(na, nb) < 2:
+        out.put(key, None, None, CI_BOOT_PAIRED if paired else CI_BOOT_INDEPENDENT)
+        return
+    point = _f(100.0 * tr(pa, 0) / tr(pb, 0))
+    if paired:
+        ci = bootstrap_interval(lambda idx: 100.0 * tr(pa[idx], 1) / tr(pb[idx], 1), na, n_boot, rng, level)
+    else:
+        ia, ib = rng.integers(0, na, size=(n_boot, na)), rng.integers(0, nb, size=(n_boot, nb))
+        ci = percentile_interval(100.0 * tr(pa[ia], 1) / tr(pb[ib], 1), level)
+    out.put(key, point, _pair(ci), CI_BOOT_PAIRED if paired else CI_BOOT_INDEPENDENT)
+
+
+def _promise_max(
+    out: _Out, tasks: Sequence[PoolTask], pos: list[np.ndarray], rng: np.random.Generator, n_boot: int, level: float
+) -> None:
+    """``promise_max = max_i λ_max(Σ̂_{i,N}, Σ^d_i)`` (every task's bound kept ⇔ ≤ 1), bootstrap over runs.
+
+    One set of resampled runs for all tasks (a run's tasks are one sample), so the interval is the max's own.
+    """
+    n = pos[0].shape[0] if pos else 0
+    if n < 2 or any(p.shape[0] != n for p in pos):
+        out.put("promise_max", None, None, CI_BOOT)
+        out.put("promise_max_task", None)
+        return
+    lam = [float(largest_generalized_eig(unbiased_covariance(p), t.sigma_d)) for p, t in zip(pos, tasks)]
+    idx = rng.integers(0, n, size=(n_boot, n))
+    reps = np.max([largest_generalized_eig(_moments_boot(p, idx)[1], t.sigma_d) for p, t in zip(pos, tasks)], axis=0)
+    j = int(np.argmax(lam))
+    out.put("promise_max", _f(lam[j]), _boot(reps, level), CI_BOOT)
+    out.put("promise_max_task", tasks[j].name)
+
+
+def pooled_metrics(
+    label: str,
+    tasks: Sequence[PoolTask],
+    cells: Sequence[PoolCell],
+    targets: Sequence[np.ndarray] | None,
+    reference: Sequence[PoolCell] | None = None,
+    reference_label: str = "osc",
+) -> dict[str, Any]:
+    """Metrics of one controller over the runs of all its seeds pooled (the seeds' runs are i.i.d.).
+
+    Every seed runs the same closed loop (one shared SDP preparation) on its own noise bank, so the ``Σ_s S'_s``
+    runs of all seeds are one sample of the closed-loop distribution: terminal statistics are recomputed on
+    the concatenated terminal positions with the same rules and interval methods as :func:`run_metrics`, counts
+    are summed, and per-stage chance satisfactions are averaged with the runs as weights. Bootstrap resamples
+    the pooled runs (seeded by the cells' ``boot_seed`` and the label; with one seed exactly the indices of
+    :func:`run_metrics`, so one seed reproduces the stored metrics). A variance ratio is paired when no seed of
+    either controller lost a run to divergence (then row ``s`` of both is the same noise), else independent.
+
+    Extra keys: ``seeds``; ``<t>.var_ratio_trace`` = ``100 · tr Σ̂_{i,N} / tr Σ̂_{i,N}(reference)`` (%);
+    ``promise_max`` = the largest ``<t>.promise`` over tasks with its own interval and ``promise_max_task``.
+    Deterministic keys (``pred_*``) are taken from the first seed.
+
+    Args:
+        label: The controller's cell label (bootstrap stream).
+        tasks: The stack's tasks in priority order.
+        cells: The controller's cells with status ok, one per seed, in seed order.
+        targets: ``μ^d_{i,N}`` per task (None: ``l2_target``, ``e_mean`` and ``hv_*`` are None).
+        reference: The reference controller's cells for the same seeds (None: no ratios).
+        reference_label: Its label (bootstrap stream of the ratios).
+
+    Returns:
+        Flat dict with the keys of :func:`run_metrics` (``promise_pred`` excepted) plus the extra keys.
+    """
+    out = _Out()
+    m0 = cells[0].metrics
+    n_boot, seed, level = int(m0.get("n_boot", 1000)), int(m0.get("boot_seed", 0)), float(m0.get("ci_level", CI_LEVEL))
+    one = len(cells) == 1
+
+    def stream(*parts: str) -> np.random.Generator:
+        return _rng(seed, *parts) if one else _rng(seed, *parts, "pooled")
+
+    S = sum(int(c.metrics.get("samples") or 0) for c in cells)
+    Su = sum(int(c.metrics.get("used") or 0) for c in cells)
+    out.put("status", "ok")
+    out.put("seeds", len(cells))
+    out.put("samples", S)
+    out.put("used", Su)
+    out.put("diverged", S - Su)
+    out.put("diverged_frac", _f((S - Su) / S) if S else None, _pair(clopper_pearson(S - Su, S, level)), CI_CP)
+    if all(c.clipped is not None for c in cells):
+        _clip_metrics(out, np.concatenate([clip_counts(np.asarray(c.clipped)) for c in cells]), level)
+    if any("qp_failures" in c.metrics for c in cells):
+        out.put("qp_failures", int(sum(int(c.metrics.get("qp_failures") or 0) for c in cells)))
+    ref_ok = reference is not None and len(reference) == len(cells)
+    paired = ref_ok and all(int(c.metrics.get("diverged") or 0) == 0 for c in [*cells, *(reference or [])])
+    pos = [_stack_rows(cells, t.name, len(t.axes)) for t in tasks]
+    errors: list[np.ndarray] | None = [] if targets is not None else None
+    for i, task in enumerate(tasks):
+        t, p = task.name, pos[i]
+        n = p.shape[0]
+        idx = stream(label, t).integers(0, n, size=(n_boot, n)) if n >= 2 else None
+        mb, Cb = _moments_boot(p, idx)
+        _position_metrics(out, t, list(task.axes), p, task.goal, None if targets is None else targets[i], mb, level)
+        if ref_ok:
+            pr = _stack_rows(reference or [], t, len(task.axes))
+            keys = [f"{t}.var_ratio_{ax}" for ax in task.axes]
+            rng = stream(label, reference_label, t, "ratio")
+            _ratio_of_positions(out, keys, p, pr, paired, rng, n_boot, level)
+            _trace_ratio(out, f"{t}.var_ratio_trace", p, pr, paired, stream(label, t, "trace"), n_boot, level)
+        if targets is not None and errors is not None:
+            e = normalised_errors(p, targets[i], task.sigma_d) if n else np.zeros(0)
+            errors.append(e)
+            out.put(f"{t}.e_mean", _f(e.mean()) if n else None, _pair(t_interval(e, level)), CI_T)
+        else:
+            out.put(f"{t}.e_mean", None, None, CI_T)
+        frac, nf = _pooled_chance(cells, t)
+        _chance_metrics(out, t, frac, nf, task.eta, float(m0.get(f"{t}.chance_eps") or math.nan), level)
+        _covariance_metrics(out, t, p, task.sigma_d, Cb, level)
+        for k, v in m0.items():
+            if k.startswith(f"{t}.pred_"):
+                out.put(k, v)
+        pc = cells[0].predicted.get(t)
+        if pc is not None:
+            ni = len(task.axes)
+            pc = np.asarray(pc, dtype=float)[:ni, :ni]
+            _promise_pred(out, t, p, 0.5 * (pc + pc.T), Cb, level)
+    _hierarchy_metrics(out, [t.name for t in tasks], errors, level)
+    _promise_max(out, tasks, pos, stream(label, "promise_max"), n_boot, level)
+    out.put("ci_level", level)
+    out.put("n_boot", n_boot)
+    out.put("boot_seed", seed)
+    return out.d
