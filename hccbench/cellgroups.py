@@ -197,6 +197,8 @@ def pooled_group(store: Store, key: GroupKey, cells: list[dict[str, Any]]) -> Gr
         mine = g.ok(lab)
         if not mine:
             continue
+        if lab == REFERENCE_LABEL:  # one deterministic noise-free run, the same in every seed: not a sample
+            mine = mine[:1]
         seeds = [c["seed"] for c in mine]
         ref = [c for c in ref_cells if c["seed"] in seeds] if lab != REFERENCE_LABEL else []
         ref_ok = len(ref) == len(mine) and bool(ref)

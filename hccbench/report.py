@@ -1,517 +1,366 @@
-"""Self-describing sweep reports: ``DIR/report.md`` (or ``.html``) and PNG plots from ``DIR/results.sqlite``.
+"""The sweep report: ``DIR/report.md`` and ``DIR/report.html`` with PNG plots, from ``DIR/results.sqlite``.
 
-Section order after qpbenchmark's reports (style.md guideline 12): metadata, contents, description, software
-versions (hccbench, Python, Pinocchio, numpy/scipy, every SDP back-end, BLAS vendor and threads), hardware,
-settings (every stack, the time-limit rule), results per robot/task (every metric of every controller, mean
-over the seeds with a 95 % Student-t interval), SDP back-ends (success rate, shifted geometric mean of the
-preparation time, relative to the best, and a Dolan-Moré performance profile), failures with their reasons,
-recordings, and an appendix listing every cell of the store with its numbers. Nothing is interactive.
+The document is the template ``hccbench/templates/sweep.md`` filled with blocks built here (the template
+holds the prose). Order: the headline (one block of rows per stack, the controllers side by side on the
+numbers a reader wants first: level-1 terminal variance against OSC, promise kept, hierarchy violation,
+chance level against η, diverged runs, preparation time), one sentence per stack saying who is ahead and
+whether HCC kept its promise, then per stack every metric grouped by task with units and the plots, the
+per-level SDP diagnostics, the back-end comparison (shifted geometric mean and performance profile,
+:mod:`hccbench.backend_stats`), failures, recordings, settings, provenance and a compact list of every cell.
 
-**Shifted geometric mean** (qpbenchmark's ``shgeom``): ``sgm(t; s) = exp(mean(log(t_p + s))) − s`` with the
-shift ``s`` = :data:`SHIFT_S` = 1 s: SDP preparation times here range from 0.1 s to minutes, and a 1 s shift
-keeps sub-second differences from dominating without flattening them as qpbenchmark's 10 s would. A failed
-preparation is charged the time limit (as qpbenchmark does). Values are divided by the best back-end's, so
-1.0 is the best and "Y" means "Y times slower than the best".
-
-**Performance profile** (Dolan & Moré 2002): for problems ``p`` attempted by every back-end ``s``,
-``r_{p,s} = t_{p,s} / min_s t_{p,s}`` (∞ when ``s`` failed) and ``ρ_s(τ) = |{p : r_{p,s} ≤ τ}| / |P|``.
+Every statistic pools the runs of all seeds (:func:`hccbench.cellgroups.pooled_group`); numbers use the one
+format of :mod:`hccbench.fmt`. :func:`headline` returns the headline's numbers as data (the tests recompute
+them from the store).
 """
 
 from __future__ import annotations
 
 import argparse
-import datetime as _dt
-import html
 import json
 import math
 import os
-import platform
 import re
-from collections import defaultdict
-from collections.abc import Iterable, Sequence
+import string
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
+from hccbench.backend_stats import SHIFT_S, problem_times, sdp_problems, shifted_geometric_mean
+from hccbench.cellgroups import RATIO_REFERENCE, Group, group_name, group_title, groups
+from hccbench.document import Block, from_template, load_template, render_html, render_markdown
+from hccbench.fmt import MISSING, fraction, num, squared, with_ci
+from hccbench.report_plots import write_plots
+from hccbench.report_sections import diagnostics_blocks, environment, provenance_blocks
 from hccbench.store import Store
+from hccbench.style import REFERENCE_LABEL, legend_note, short_labels
 
-SHIFT_S = 1.0  # s, shift of the shifted geometric mean of SDP preparation times
-CI_LEVEL = 0.95  # two-sided Student-t interval over seeds
-KEY_METRIC_PATTERNS: tuple[str, ...] = (  # row order of the per-stack tables (regular expressions)
-    r"\.var_ratio_",
-    r"^hv_frac",
-    r"^hv_mean",
-    r"^hv_diff",
-    r"\.chance_min$",
-    r"\.chance_ok$",
-    r"\.promise$",
-    r"\.pred_promise$",
-    r"\.promise_pred$",
-    r"\.l2_goal$",
-    r"\.l2_target$",
-    r"\.e_mean$",
-    r"\.var_",
-    r"\.mean_",
-    r"\.pred_var_",
-    r"\.pred_mean_",
-    r"\.cov_eig_max$",
-    r"\.cov_ok$",
-    r"^used$",
-    r"^diverged",
-    r"^clip",
-    r"qp_failures",
+__all__ = ["build_report", "environment", "headline", "report_command", "write_report"]
+
+TEMPLATE = "sweep"
+FORMATS = ("md", "html")
+HEADLINE_ID = "headline"
+HEADLINE_HEADER = [
+    "stack",
+    "controller",
+    "level-1 variance vs OSC",
+    "promise (λ_max ≤ 1)",
+    "hierarchy violation",
+    "chance min vs η",
+    "diverged runs",
+    "prepare (s)",
+]
+VERDICT = string.Template("**${stack}**: ${best}${promises}.")
+BEST = string.Template("${who} has the lowest level-1 variance, ${ratio} of OSC's")
+NOBODY = string.Template("no controller has a lower level-1 variance than OSC (closest: ${who}, ${ratio})")
+PROMISE = string.Template("${who}'s promise ${word} (λ_max ${value})")
+# Row order inside a task group of the full table (regular expressions on the key after "<task>.").
+TASK_KEY_ORDER: tuple[str, ...] = (
+    r"^mean_",
+    r"^var_(?!ratio)",
+    r"^var_ratio_(?!trace)",
+    r"^var_ratio_trace$",
+    r"^l2_goal$",
+    r"^l2_target$",
+    r"^e_mean$",
+    r"^chance_min$",
+    r"^chance_ok$",
+    r"^cov_eig_max$",
+    r"^cov_ok$",
+    r"^promise$",
+    r"^promise_pred$",
+    r"^pred_promise$",
+    r"^pred_mean_",
+    r"^pred_var_",
 )
-_META_METRICS = frozenset({"status", "message", "samples", "ci_level", "n_boot", "boot_seed"})
-_DISTS = (
-    "hccbench",
-    "numpy",
-    "scipy",
-    "pin",
-    "matplotlib",
-    "rerun-sdk",
-    "qpsolvers",
-    "daqp",
-    "proxsuite",
-    "cvxpy",
-    "clarabel",
-    "scs",
-    "mosek",
-    "distributed",
+RUN_KEYS: tuple[str, ...] = (
+    "samples",
+    "used",
+    "diverged",
+    "diverged_frac",
+    "clip_events",
+    "clip_runs",
+    "clip_mean",
+    "clip_max",
+    "qp_failures",
 )
+HIDDEN_SUFFIXES = (".ci", ".ci_method", ".chance_eps", ".chance_eta", ".chance_min_stage")
 
 
-# ============================================================================================ environment
-def _dist_version(name: str) -> str:
-    from importlib.metadata import PackageNotFoundError, version
+# ============================================================================================ headline
+@dataclass(frozen=True)
+class HeadlineRow:
+    """The headline numbers of one controller on one stack (None where undefined).
 
-    try:
-        return version(name)
-    except PackageNotFoundError:
-        return ""
-
-
-def _cpu_model() -> str:
-    try:
-        with open("/proc/cpuinfo", encoding="utf-8") as fh:
-            for line in fh:
-                if line.startswith("model name"):
-                    return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine()
-
-
-def _memory_gib() -> float | None:
-    try:
-        with open("/proc/meminfo", encoding="utf-8") as fh:
-            for line in fh:
-                if line.startswith("MemTotal:"):
-                    return round(int(line.split()[1]) / 1024**2, 1)
-    except OSError:
-        pass
-    return None
-
-
-def _blas() -> dict[str, Any]:
-    out: dict[str, Any] = {}
-    try:
-        cfg = np.show_config(mode="dicts")  # type: ignore[call-arg]
-        b = cfg.get("Build Dependencies", {}).get("blas", {})
-        out = {"name": b.get("name", ""), "version": b.get("version", "")}
-        if b.get("openblas configuration"):
-            out["configuration"] = b["openblas configuration"]
-    except Exception:  # noqa: BLE001 - older numpy: leave it out
-        pass
-    try:
-        from threadpoolctl import threadpool_info
-
-        out["threads (client)"] = [d.get("num_threads") for d in threadpool_info()]
-    except ImportError:
-        out["threads (client)"] = (
-            os.environ.get("OMP_NUM_THREADS") or os.environ.get("OPENBLAS_NUM_THREADS") or "default"
-        )
-    return out
-
-
-def environment(solver_specs: Iterable[str] = ()) -> dict[str, Any]:
-    """Software and hardware description stored with every ``hccbench run`` and printed in reports.
-
-    Args:
-        solver_specs: SDP back-end specs whose versions to record (e.g. ``["clarabel", "cvxpy:SCS"]``).
-
-    Returns:
-        JSON-ready dict: ``versions``, ``solvers``, ``blas``, ``cpu``, ``cores``, ``memory_gib``,
-        ``platform``, ``python``, ``date``, ``run_by``.
-    """
-    import getpass
-    import sys
-
-    solvers: dict[str, str] = {}
-    for spec in solver_specs:
-        try:
-            from hccbench.conic import make_solver
-
-            solvers[spec] = str(make_solver(spec).version())
-        except Exception as exc:  # noqa: BLE001
-            solvers[spec] = f"unavailable ({type(exc).__name__})"
-    try:
-        user = getpass.getuser()
-    except Exception:  # noqa: BLE001
-        user = "?"
-    return {
-        "versions": {d: v for d in _DISTS if (v := _dist_version(d))},
-        "solvers": solvers,
-        "blas": _blas(),
-        "cpu": _cpu_model(),
-        "cores": os.cpu_count(),
-        "memory_gib": _memory_gib(),
-        "platform": platform.platform(),
-        "python": sys.version.split()[0],
-        "date": _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds"),
-        "run_by": f"{user}@{platform.node()}",
-    }
-
-
-# ============================================================================================ statistics
-def shifted_geometric_mean(values: Sequence[float], shift: float = SHIFT_S) -> float:
-    """``exp(mean(log(v + shift))) − shift`` (qpbenchmark's ``shgeom``).
-
-    Raises:
-        ValueError: A negative value or a shift < 0.
-    """
-    v = np.asarray(values, dtype=float)
-    if v.size == 0:
-        return float("nan")
-    if np.any(v < 0) or shift < 0:
-        raise ValueError("shifted geometric mean of negative values or with a negative shift")
-    return float(np.exp(np.mean(np.log(v + shift))) - shift)
-
-
-def mean_interval(values: Sequence[float], level: float = CI_LEVEL) -> tuple[float, float]:
-    """Mean and the half-width of its two-sided Student-t interval (NaN half-width for fewer than 2 values)."""
-    v = np.asarray([x for x in values if x is not None and np.isfinite(x)], dtype=float)
-    if v.size == 0:
-        return float("nan"), float("nan")
-    if v.size == 1:
-        return float(v[0]), float("nan")
-    from scipy.stats import t
-
-    hw = float(t.ppf(0.5 + level / 2, v.size - 1) * v.std(ddof=1) / math.sqrt(v.size))
-    return float(v.mean()), hw
-
-
-def performance_profile(times: dict[str, dict[str, float]]) -> tuple[np.ndarray, dict[str, np.ndarray]]:
-    """Dolan-Moré profile of back-ends over the problems every back-end attempted.
-
-    Args:
-        times: ``solver -> problem -> seconds`` (``inf`` for a failure).
-
-    Returns:
-        ``(taus, {solver: ρ_s(τ)})`` on a log grid from 1 to the largest finite ratio (× 1.1).
-    """
-    solvers = sorted(times)
-    problems = sorted(set.intersection(*(set(times[s]) for s in solvers))) if solvers else []
-    if not problems:
-        return np.ones(1), {s: np.zeros(1) for s in solvers}
-    T = np.array([[times[s][p] for s in solvers] for p in problems], dtype=float)
-    best = np.min(T, axis=1, keepdims=True)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        R = np.where(np.isfinite(T) & np.isfinite(best), T / best, np.inf)
-    finite = R[np.isfinite(R)]
-    top = float(finite.max()) * 1.1 if finite.size else 2.0
-    taus = np.geomspace(1.0, max(top, 1.01), 200)
-    return taus, {s: (R[:, j][None, :] <= taus[:, None]).mean(axis=1) for j, s in enumerate(solvers)}
-
-
-def fmt(v: Any) -> str:
-    """Numbers with 6 significant digits (the appendix test compares at this precision)."""
-    if v is None:
-        return "–"
-    if isinstance(v, bool):
-        return str(v)
-    if isinstance(v, int | np.integer):
-        return str(int(v))
-    if isinstance(v, float | np.floating):
-        f = float(v)
-        return "nan" if math.isnan(f) else f"{f:.6g}"
-    return str(v)
-
-
-def _fmt_ci(mean: float, hw: float) -> str:
-    if math.isnan(mean):
-        return "–"
-    return fmt(mean) if math.isnan(hw) else f"{fmt(mean)} ± {hw:.2g}"
-
-
-# ============================================================================================ document model
-@dataclass
-class Block:
-    """One block of the report.
-
-    Kinds: ``h`` (a = level, b = text), ``p`` (a = text), ``table`` (a = header, b = rows), ``img`` (a = path,
-    b = alt text), ``ul`` (a = items), ``code`` (a = text).
+    Attributes:
+        group: Stack group key.
+        label: Full cell label.
+        status: ``ok`` or the failure status of its cells.
+        level1_ratio: ``100 · tr Σ̂_N / tr Σ̂_N(osc)`` of the first task (%), with ``level1_ci``.
+        level1_trace: ``tr Σ̂_N`` of the first task (unit²).
+        promise: ``max_i λ_max(Σ̂_{i,N}, Σ^d_i)`` with ``promise_ci``; ``promises``: whether the controller
+            predicts its covariances (HCC variants) and so promises the bound.
+        hv: The worst pair's hierarchy-violation fraction with ``hv_ci`` and ``hv_pair``.
+        chance: The worst task's lowest chance satisfaction with ``chance_ci``, ``chance_eta``, ``chance_task``.
+        diverged: Diverged runs of ``samples``.
+        prepare: Preparation time (s): the largest over the seeds (they share one preparation).
     """
 
-    kind: str
-    a: Any = None
-    b: Any = None
+    group: tuple[str, str, int, int, str]
+    label: str
+    status: str
+    level1_ratio: float | None = None
+    level1_ci: list[float | None] | None = None
+    level1_trace: float | None = None
+    promise: float | None = None
+    promise_ci: list[float | None] | None = None
+    promises: bool = False
+    hv: float | None = None
+    hv_ci: list[float | None] | None = None
+    hv_pair: str = ""
+    chance: float | None = None
+    chance_ci: list[float | None] | None = None
+    chance_eta: float | None = None
+    chance_task: str = ""
+    diverged: int | None = None
+    samples: int | None = None
+    prepare: float | None = None
+
+    @property
+    def promise_word(self) -> str:
+        """``kept`` (λ ≤ 1), ``broken`` (interval above 1), ``unclear``; ``met``/``exceeded`` without a promise."""
+        if self.promise is None:
+            return MISSING
+        lo = None if not self.promise_ci else self.promise_ci[0]
+        if self.promise <= 1.0:
+            return "kept" if self.promises else "met"
+        if lo is not None and lo > 1.0:
+            return "broken" if self.promises else "exceeded"
+        return "unclear"
 
 
-def _md_cell(x: Any) -> str:
-    return str(x).replace("|", "\\|").replace("\n", " ")
-
-
-def render_markdown(blocks: Sequence[Block]) -> str:
-    """Markdown text of a document."""
-    out: list[str] = []
-    for bl in blocks:
-        if bl.kind == "h":
-            out.append("#" * bl.a + " " + bl.b)
-        elif bl.kind == "p":
-            out.append(bl.a)
-        elif bl.kind == "table":
-            out.append("| " + " | ".join(_md_cell(h) for h in bl.a) + " |")
-            out.append("|" + "|".join(":---" if i == 0 else "---:" for i in range(len(bl.a))) + "|")
-            for r in bl.b:
-                out.append("| " + " | ".join(_md_cell(x) for x in r) + " |")
-        elif bl.kind == "img":
-            out.append(f"![{bl.b}]({bl.a})")
-        elif bl.kind == "ul":
-            out.extend(f"- {x}" for x in bl.a)
-        elif bl.kind == "code":
-            out.append("```\n" + bl.a + "\n```")
-        out.append("")
-    return "\n".join(out)
-
-
-def _inline_html(text: str) -> str:
-    t = html.escape(text)
-    t = re.sub(r"`([^`]+)`", r"<code>\1</code>", t)
-    t = re.sub(r"\*\*([^*]+)\*\*", r"<b>\1</b>", t)
-    return re.sub(r"\[([^\]]+)\]\(([^)]+)\)", r'<a href="\2">\1</a>', t)
-
-
-def render_html(blocks: Sequence[Block], title: str) -> str:
-    """Stand-alone HTML of a document (same content as the Markdown)."""
-    out = [
-        "<!DOCTYPE html><html><head><meta charset='utf-8'>",
-        f"<title>{html.escape(title)}</title><style>body{{font-family:sans-serif;max-width:72em;margin:auto}}"
-        "table{border-collapse:collapse}td,th{border:1px solid #ccc;padding:2px 6px;text-align:right}"
-        "td:first-child,th:first-child{text-align:left}img{max-width:100%}</style></head><body>",
-    ]
-    for bl in blocks:
-        if bl.kind == "h":
-            slug = _slug(bl.b)
-            out.append(f"<h{bl.a} id='{slug}'>{_inline_html(bl.b)}</h{bl.a}>")
-        elif bl.kind == "p":
-            out.append(f"<p>{_inline_html(bl.a)}</p>")
-        elif bl.kind == "table":
-            out.append("<table><tr>" + "".join(f"<th>{_inline_html(str(h))}</th>" for h in bl.a) + "</tr>")
-            for r in bl.b:
-                out.append("<tr>" + "".join(f"<td>{_inline_html(str(x))}</td>" for x in r) + "</tr>")
-            out.append("</table>")
-        elif bl.kind == "img":
-            out.append(f"<p><img src='{html.escape(bl.a)}' alt='{html.escape(bl.b)}'></p>")
-        elif bl.kind == "ul":
-            out.append("<ul>" + "".join(f"<li>{_inline_html(x)}</li>" for x in bl.a) + "</ul>")
-        elif bl.kind == "code":
-            out.append(f"<pre>{html.escape(bl.a)}</pre>")
-    out.append("</body></html>")
-    return "\n".join(out)
-
-
-def _slug(text: str) -> str:
-    s = re.sub(r"[^\w\- ]", "", text.lower()).strip()
-    return re.sub(r"\s+", "-", s)
-
-
-# ============================================================================================ content
-def stack_hash(c: dict[str, Any]) -> str:
-    """Short content hash of a cell's full stack configuration (cells of different configurations never mix)."""
-    from hccbench.store import config_key
-
-    return config_key((c.get("config") or {}).get("stack") or {})[:8]
-
-
-def group_key(c: dict[str, Any]) -> tuple[str, str, int, int, str]:
-    """Cells are tabulated per (robot, task, horizon, runs, stack configuration)."""
-    return (c["robot"], c["task"], int(c["horizon"] or 0), int(c["samples"] or 0), stack_hash(c))
-
-
-def group_title(k: tuple[str, str, int, int, str]) -> str:
-    """Heading of one stack's table (with the configuration hash: a store can hold an older configuration)."""
-    return f"{k[0]} / {k[1]} (N = {k[2]}, {k[3]} runs, stack config {k[4]})"
-
-
-def label_order(labels: Iterable[str]) -> list[str]:
-    """``osc w/o``, ``osc``, then the others alphabetically."""
-    first = {"osc w/o": 0, "osc": 1}
-    return sorted(set(labels), key=lambda lab: (first.get(lab, 2), lab))
-
-
-def is_summary_metric(name: str, value: Any) -> bool:
-    """Scalar metrics shown in the per-stack tables (not intervals, methods, settings or per-stage lists)."""
-    if _numeric(value) is None or name in _META_METRICS:
-        return False
-    return not name.endswith((".ci", ".ci_method", ".chance_eps", ".chance_eta", ".chance_min_stage"))
-
-
-def metric_order(names: Iterable[str]) -> list[str]:
-    """Metrics in the order of :data:`KEY_METRIC_PATTERNS` (the paper's Table I quantities first)."""
-
-    def rank(n: str) -> tuple[int, str]:
-        for i, pat in enumerate(KEY_METRIC_PATTERNS):
-            if re.search(pat, n):
-                return i, n
-        return len(KEY_METRIC_PATTERNS), n
-
-    return sorted(set(names), key=rank)
-
-
-def _numeric(v: Any) -> float | None:
-    if isinstance(v, bool):
-        return float(v)
-    if isinstance(v, int | float) and not (isinstance(v, float) and math.isnan(v)):
-        return float(v)
-    return None
-
-
-def _ci_of(metrics: dict[str, Any], name: str) -> tuple[float, float] | None:
-    ci = metrics.get(f"{name}.ci")
-    if isinstance(ci, list) and len(ci) == 2 and all(_numeric(x) is not None for x in ci):
-        return float(ci[0]), float(ci[1])
-    return None
-
-
-def summary_value(cells: list[dict[str, Any]], name: str) -> str:
-    """One table entry of metric ``name`` over the cells of one controller.
-
-    One seed: the value with its own 95 % interval ``[lo, hi]`` (``name.ci``); several seeds: the mean over
-    the seeds ± the half-width of the Student-t interval over seeds.
-    """
-    ok = [c for c in cells if c["status"] == "ok" and _numeric(c["metrics"].get(name)) is not None]
+def _headline_row(g: Group, lab: str) -> HeadlineRow:
+    ok = g.ok(lab)
     if not ok:
-        return "–"
-    if len(ok) == 1:
-        m = ok[0]["metrics"]
-        v = m[name]
-        ci = _ci_of(m, name)
-        return fmt(v) + ("" if ci is None else f" [{fmt(ci[0])}, {fmt(ci[1])}]")
-    if all(isinstance(c["metrics"][name], bool) for c in ok):
-        return f"{sum(bool(c['metrics'][name]) for c in ok)}/{len(ok)} seeds true"
-    mean, hw = mean_interval([float(_numeric(c["metrics"][name]) or 0.0) for c in ok])
-    return _fmt_ci(mean, hw) + f" ({len(ok)} seeds)"
-
-
-def _results_section(cells: list[dict[str, Any]]) -> list[Block]:
-    out: list[Block] = [Block("h", 2, "Results by robot and task")]
-    out.append(
-        Block(
-            "p",
-            "One column per controller, one row per metric (names as in `hccbench.metrics`: `<task>.var_ratio_<axis>`"
-            " = 100 · var / var(osc) in %, `hv_frac.<k>><i>` = fraction of runs whose higher-priority task k is"
-            " further from its target than task i, `<task>.chance_min` = lowest per-stage chance satisfaction,"
-            " `<task>.promise` = λ_max(Σ̂_N, Σ^d) (≤ 1: bound kept), `<task>.l2_goal`/`l2_target` = terminal mean"
-            " errors). With one seed an entry is the value and its own 95 % interval [lo, hi] from"
-            " `hccbench.metrics`; with several seeds it is the mean over the seeds ± the half-width of the"
-            f" {int(CI_LEVEL * 100)} % Student-t interval over seeds. Diverged runs are excluded from every"
-            " statistic; `osc w/o` is the noise-free OSC reference (one run); ratios are relative to `osc` on the"
-            " same noise bank (common random numbers).",
-        )
+        statuses = sorted({c["status"] for c in g.by_label[lab]})
+        return HeadlineRow(g.key, lab, "/".join(statuses))
+    pm = g.pooled[lab]
+    t1 = g.tasks[0]
+    trace = sum(pm.get(f"{t1.name}.var_{a}") or math.nan for a in t1.axes)
+    pairs = [(k, v) for k, v in pm.items() if k.startswith("hv_frac.") and not k.endswith(HIDDEN_SUFFIXES)]
+    pairs = [(k, v) for k, v in pairs if v is not None]
+    worst_hv = max(pairs, key=lambda kv: kv[1], default=(None, None))
+    chance = [(t, pm.get(f"{t.name}.chance_min")) for t in g.tasks]
+    chance = [(t, v) for t, v in chance if v is not None]
+    worst_ch = min(chance, key=lambda tv: tv[1] - tv[0].eta, default=(None, None))
+    return HeadlineRow(
+        g.key,
+        lab,
+        "ok",
+        level1_ratio=pm.get(f"{t1.name}.var_ratio_trace"),
+        level1_ci=pm.get(f"{t1.name}.var_ratio_trace.ci"),
+        level1_trace=None if math.isnan(trace) else trace,
+        promise=pm.get("promise_max"),
+        promise_ci=pm.get("promise_max.ci"),
+        promises=any(k.endswith(".pred_promise") for k in pm),
+        hv=worst_hv[1],
+        hv_ci=pm.get(f"{worst_hv[0]}.ci") if worst_hv[0] else None,
+        hv_pair=worst_hv[0].removeprefix("hv_frac.") if worst_hv[0] else "",
+        chance=worst_ch[1],
+        chance_ci=pm.get(f"{worst_ch[0].name}.chance_min.ci") if worst_ch[0] else None,
+        chance_eta=worst_ch[0].eta if worst_ch[0] else None,
+        chance_task=worst_ch[0].name if worst_ch[0] else "",
+        diverged=pm.get("diverged"),
+        samples=pm.get("samples"),
+        prepare=max(float(c["prepare_time"] or 0.0) for c in ok),
     )
-    groups: dict[tuple[str, str, int, int, str], list[dict[str, Any]]] = defaultdict(list)
-    for c in cells:
-        groups[group_key(c)].append(c)
-    for g in sorted(groups):
-        gc = groups[g]
-        labels = label_order(c["label"] for c in gc)
-        out.append(Block("h", 3, group_title(g)))
-        by_label: dict[str, list[dict[str, Any]]] = defaultdict(list)
-        for c in gc:
-            by_label[c["label"]].append(c)
-        names = metric_order(
-            n for c in gc if c["status"] == "ok" for n, v in c["metrics"].items() if is_summary_metric(n, v)
-        )
-        rows: list[list[str]] = [
-            ["cells ok / total"]
-            + [f"{sum(c['status'] == 'ok' for c in by_label[lab])} / {len(by_label[lab])}" for lab in labels],
-            ["seeds"] + [",".join(str(s) for s in sorted({c["seed"] for c in by_label[lab]})) for lab in labels],
-        ]
-        rows += [[n] + [summary_value(by_label[lab], n) for lab in labels] for n in names]
-        for col, name in (("prepare_time", "prepare time (s)"), ("sim_time", "simulation time (s)")):
-            vals = [[c[col] or 0.0 for c in by_label[lab] if c["status"] == "ok"] for lab in labels]
-            rows.append([name] + [_fmt_ci(*mean_interval(v)) for v in vals])
-        out.append(Block("table", ["metric", *labels], rows))
+
+
+def headline(gs: Sequence[Group]) -> list[HeadlineRow]:
+    """The headline numbers of every controller (the noise-free reference excepted) on every stack."""
+    return [_headline_row(g, lab) for g in gs for lab in g.labels if lab != REFERENCE_LABEL]
+
+
+def _headline_cells(r: HeadlineRow, g: Group, short: str, best: bool) -> list[str]:
+    if r.status != "ok":
+        return [short, f"failed: {r.status}", *([MISSING] * 5)]
+    unit = squared(g.units.get(g.tasks[0].name, ""))
+    if r.label == RATIO_REFERENCE:
+        level1 = f"tr Σ̂_N = {num(r.level1_trace, unit)}"
+    else:
+        level1 = with_ci(r.level1_ratio, r.level1_ci, "%")
+        level1 = f"**{level1}**" if best else level1
+    promise = f"{r.promise_word}: {with_ci(r.promise, r.promise_ci)}" if r.promise is not None else MISSING
+    hv = with_ci(r.hv, r.hv_ci) + (f" ({r.hv_pair})" if r.hv is not None and len(g.tasks) > 2 else "")
+    chance = MISSING
+    if r.chance is not None:
+        rel = "≥" if r.chance >= (r.chance_eta or 0.0) else "<"
+        chance = f"{with_ci(r.chance, r.chance_ci)} {rel} {num(r.chance_eta)}"
+        chance += f" ({r.chance_task})" if len(g.tasks) > 1 else ""
+    div = fraction(r.diverged, r.samples) if r.diverged is not None and r.samples else MISSING
+    return [short, level1, promise, hv, chance, div, num(r.prepare)]
+
+
+def _best(rows: list[HeadlineRow]) -> HeadlineRow | None:
+    cand = [r for r in rows if r.label != RATIO_REFERENCE and r.level1_ratio is not None]
+    return min(cand, key=lambda r: r.level1_ratio or math.inf, default=None)
+
+
+def headline_blocks(gs: Sequence[Group], rows: list[HeadlineRow]) -> tuple[list[Block], list[Block], str]:
+    """The headline table, one verdict sentence per stack, and the legend note of shortened labels."""
+    table: list[list[str]] = []
+    verdicts: list[str] = []
+    labels: list[str] = []
+    for g in gs:
+        mine = [r for r in rows if r.group == g.key]
+        shorts = short_labels(g.labels)
+        labels += g.labels
+        best = _best(mine)
+        for i, r in enumerate(mine):
+            name = group_name(g.key) if i == 0 else ""
+            table.append([name, *_headline_cells(r, g, shorts[r.label], r is best and (r.level1_ratio or 0) < 100)])
+        verdicts.append(_verdict(g, mine, best, shorts))
+    if not table:
+        return [Block("p", "No cell of this store succeeded: nothing to compare (see Failures).")], [], ""
+    return [Block("table", HEADLINE_HEADER, table, id=HEADLINE_ID)], [Block("ul", verdicts)], legend_note(labels)
+
+
+def _verdict(g: Group, rows: list[HeadlineRow], best: HeadlineRow | None, shorts: dict[str, str]) -> str:
+    if best is None:
+        lead = "no level-1 variance to compare"
+    else:
+        fields = {"who": shorts[best.label], "ratio": with_ci(best.level1_ratio, best.level1_ci, "%")}
+        lead = (BEST if (best.level1_ratio or 0.0) < 100.0 else NOBODY).substitute(fields)
+    promised = [r for r in rows if r.promises and r.promise is not None]
+    promises = "".join(
+        "; " + PROMISE.substitute(who=shorts[r.label], word=r.promise_word, value=with_ci(r.promise, r.promise_ci))
+        for r in promised
+    )
+    return VERDICT.substitute(stack=group_name(g.key), best=lead, promises=promises)
+
+
+# ============================================================================================ full tables
+def metric_unit(key: str, g: Group) -> str:
+    """Unit of a metric key on a stack (``""`` for dimensionless ones)."""
+    if key in ("prepare_time", "sim_time"):
+        return "s"
+    task, _, rest = key.partition(".")
+    if task not in g.units or not rest:
+        return ""
+    axes = dict(zip(next(t.axes for t in g.tasks if t.name == task), g.axis_units.get(task, [])))
+    m = re.match(r"^(pred_)?(mean|var)_(\w+)$", rest)
+    if m and m.group(3) in axes:
+        return axes[m.group(3)] if m.group(2) == "mean" else squared(axes[m.group(3)])
+    if rest.startswith("var_ratio_"):
+        return "%"
+    if rest in ("l2_goal", "l2_target"):
+        return g.units[task]
+    if rest == "cov_eig_max":
+        return squared(g.units[task])
+    return ""
+
+
+def _task_rank(rest: str) -> tuple[int, str]:
+    for i, pat in enumerate(TASK_KEY_ORDER):
+        if re.search(pat, rest):
+            return i, rest
+    return len(TASK_KEY_ORDER), rest
+
+
+def _shown(key: str, value: Any) -> bool:
+    if key.endswith(HIDDEN_SUFFIXES) or key in ("status", "message", "ci_level", "n_boot", "boot_seed", "seeds"):
+        return False
+    return value is None or isinstance(value, bool | int | float)
+
+
+def _entry(pm: dict[str, Any] | None, key: str) -> str:
+    if pm is None or key not in pm:
+        return MISSING
+    v = pm[key]
+    if isinstance(v, bool):
+        return num(v)
+    return with_ci(v, pm.get(f"{key}.ci"))
+
+
+def stack_table(g: Group) -> Block:
+    """Every metric of one stack: a column per controller, rows grouped by task, a unit column."""
+    labels = g.labels
+    pooled = [g.pooled.get(lab) for lab in labels]
+    keys = {k for pm in pooled if pm for k, v in pm.items() if _shown(k, v)}
+    blank = [""] * len(labels)
+    rows: list[list[str]] = [
+        ["**runs**", "", *blank],
+        ["cells ok / total", ""] + [f"{len(g.ok(lab))} / {len(g.by_label[lab])}" for lab in labels],
+        ["seeds", ""] + [",".join(str(c["seed"]) for c in g.by_label[lab]) for lab in labels],
+    ]
+    rows += [[k, "", *[_entry(pm, k) for pm in pooled]] for k in RUN_KEYS if k in keys]
+    for col, name in (("prepare_time", "prepare_time"), ("sim_time", "sim_time (mean per seed)")):
+        vals = [[float(c[col] or 0.0) for c in g.ok(lab)] for lab in labels]
+        agg = [MISSING if not v else num(max(v) if col == "prepare_time" else sum(v) / len(v)) for v in vals]
+        rows.append([name, "s", *agg])
+    for level, t in enumerate(g.tasks, start=1):
+        rows.append([f"**task {t.name}** (level {level}, η = {num(t.eta)})", "", *blank])
+        mine = sorted((k for k in keys if k.startswith(f"{t.name}.")), key=lambda k: _task_rank(k.split(".", 1)[1]))
+        rows += [[k, metric_unit(k, g), *[_entry(pm, k) for pm in pooled]] for k in mine]
+    rest = sorted(k for k in keys if k.startswith(("hv_", "promise_max")))
+    if rest:
+        rows.append(["**hierarchy and all tasks**", "", *blank])
+        rows += [[k, "", *[_entry(pm, k) for pm in pooled]] for k in rest]
+    return Block("table", ["metric", "unit", *labels], rows)
+
+
+def results_blocks(gs: Sequence[Group], plots: dict[str, Any]) -> list[Block]:
+    """Per stack: its heading, the full table and its plots."""
+    out: list[Block] = []
+    for g in gs:
+        out.append(Block("h", 3, group_title(g.key)))
+        out.append(stack_table(g))
+        for p in plots.get("terminal", {}).get(g.key, []):
+            out.append(Block("img", p, f"terminal scatter {g.key[1]}"))
+        if g.key in plots.get("variance", {}):
+            out.append(Block("img", plots["variance"][g.key], f"terminal variance {g.key[1]}"))
     return out
 
 
-def sdp_problems(cells: list[dict[str, Any]]) -> dict[str, dict[str, dict[str, Any]]]:
-    """``solver -> problem -> representative cell`` for SDP cells (one per shared SDP: the lowest seed)."""
-    out: dict[str, dict[str, dict[str, Any]]] = defaultdict(dict)
-    for c in sorted((c for c in cells if c["solver"]), key=lambda c: c["seed"]):
-        settings = {k: v for k, v in c["settings"].items()}
-        prob = f"{c['task']} N={c['horizon']} [{stack_hash(c)}] {c['controller']}" + (
-            "{" + ",".join(f"{k}={v}" for k, v in sorted(settings.items())) + "}" if settings else ""
-        )
-        out[c["solver"]].setdefault(prob, c)
-    return out
-
-
-def _sdp_section(cells: list[dict[str, Any]], limit: float, plots: dict[str, str]) -> list[Block]:
+# ============================================================================================ other sections
+def backends_blocks(cells: list[dict[str, Any]], limit: float, plots: dict[str, Any]) -> list[Block]:
+    """Success rate, shifted geometric mean and performance profile of the SDP back-ends."""
     probs = sdp_problems(cells)
-    out: list[Block] = [Block("h", 2, "SDP back-ends")]
     if not probs:
-        out.append(Block("p", "No cell of this store used an SDP back-end."))
-        return out
-    out.append(
+        return [Block("p", "No cell of this store used an SDP back-end.")]
+    out = [
         Block(
             "p",
-            "One problem = one shared SDP preparation (stack, horizon, [stack config hash], controller, settings; "
-            "every seed uses the "
-            "same solve). Time = wall time of the controller's `prepare` (SDP assembly and solve of every task). "
-            f"Shifted geometric mean with shift {SHIFT_S:g} s; failures are charged the job time limit "
-            f"({limit:g} s, the largest `--time-limit` used on this store). Relative = divided by the best "
-            "back-end's (1.0 = best).",
+            "One problem = one shared SDP preparation (stack, horizon, [stack config hash], controller, settings;"
+            " every seed uses the same solve). Time = wall time of the controller's `prepare`. Shifted geometric"
+            f" mean with shift {num(SHIFT_S, 's')}; failures are charged the job time limit ({num(limit, 's')}, the"
+            " largest `--time-limit` used on this store). Relative = divided by the best back-end's (1 = best).",
         )
-    )
-    times: dict[str, dict[str, float]] = {}
-    rows_raw = []
+    ]
+    times = problem_times(probs)
+    raw = []
     for s, pc in sorted(probs.items()):
-        ts = {p: (float(c["prepare_time"] or 0.0) if c["status"] == "ok" else math.inf) for p, c in pc.items()}
-        times[s] = ts
-        charged = [t if math.isfinite(t) else limit for t in ts.values()]
+        ts = times[s]
         ok = sum(math.isfinite(t) for t in ts.values())
         version = next((c["solver_version"] for c in pc.values() if c["solver_version"]), "")
-        rows_raw.append((s, version, len(ts), ok, shifted_geometric_mean(charged)))
-    best = min((r[4] for r in rows_raw if math.isfinite(r[4])), default=float("nan"))
+        raw.append(
+            (s, version, len(ts), ok, shifted_geometric_mean([t if math.isfinite(t) else limit for t in ts.values()]))
+        )
+    best = min((r[4] for r in raw if math.isfinite(r[4])), default=math.nan)
     rows = [
-        [
-            s,
-            v or "?",
-            str(n),
-            f"{100.0 * ok / n:.0f} % ({ok}/{n})",
-            fmt(g),
-            fmt(g / best if best > 0 else float("nan")),
-        ]
-        for s, v, n, ok, g in rows_raw
+        [s, v or "?", str(n), f"{num(100.0 * ok / n)} % ({ok}/{n})", num(g), num(g / best if best > 0 else math.nan)]
+        for s, v, n, ok, g in raw
     ]
     out.append(
-        Block(
-            "table",
-            ["back-end", "version", "problems", "success rate", "shifted geo. mean (s)", "relative"],
-            rows,
-        )
+        Block("table", ["back-end", "version", "problems", "success rate", "shifted geo. mean (s)", "relative"], rows)
     )
-    all_probs = sorted({p for pc in probs.values() for p in pc})
     solvers = sorted(probs)
     detail = []
-    for p in all_probs:
+    for p in sorted({p for pc in probs.values() for p in pc}):
         row = [p]
         for s in solvers:
             c = probs[s].get(p)
-            row.append("–" if c is None else (fmt(c["prepare_time"]) if c["status"] == "ok" else c["status"]))
+            row.append(MISSING if c is None else (num(c["prepare_time"]) if c["status"] == "ok" else c["status"]))
         detail.append(row)
     out.append(Block("p", "Preparation time per problem (s), or the failure status:"))
     out.append(Block("table", ["problem", *solvers], detail))
@@ -521,19 +370,11 @@ def _sdp_section(cells: list[dict[str, Any]], limit: float, plots: dict[str, str
     return out
 
 
-def _failures_section(cells: list[dict[str, Any]]) -> list[Block]:
+def failures_blocks(cells: list[dict[str, Any]]) -> list[Block]:
+    """The cells that did not succeed, with their reason."""
     failed = [c for c in cells if c["status"] != "ok"]
-    out = [Block("h", 2, "Failures")]
     if not failed:
-        out.append(Block("p", "None: every cell succeeded."))
-        return out
-    out.append(
-        Block(
-            "p",
-            f"{len(failed)} cell(s) did not succeed. They are kept in the store with their reason and run again "
-            "by the next `hccbench run` on this directory.",
-        )
-    )
+        return [Block("p", "None: every cell succeeded.")]
     rows = [
         [
             f"{c['robot']}/{c['task']} N={c['horizon']}",
@@ -544,137 +385,39 @@ def _failures_section(cells: list[dict[str, Any]]) -> list[Block]:
         ]
         for c in failed
     ]
-    out.append(Block("table", ["stack", "controller", "seed", "status", "reason"], rows))
-    return out
+    return [
+        Block(
+            "p",
+            f"{len(failed)} cell(s) did not succeed. They are kept in the store with their reason and run again by"
+            " the next `hccbench run` on this directory.",
+        ),
+        Block("table", ["stack", "controller", "seed", "status", "reason"], rows),
+    ]
 
 
-def _recordings_section(cells: list[dict[str, Any]], directory: Path) -> list[Block]:
+def recordings_blocks(cells: list[dict[str, Any]], directory: Path) -> list[Block]:
+    """Links to the recordings with the command that opens each."""
     recs = sorted({c["recording_path"] for c in cells if c["recording_path"]})
-    out = [Block("h", 2, "Recordings")]
     if not recs:
-        out.append(Block("p", "No recordings (`hccbench run --record` writes them; on by default for small sweeps)."))
-        return out
+        return [Block("p", "No recordings (`hccbench run --record` writes them; on by default for small sweeps).")]
     items = []
     for r in recs:
         exists = (directory / r).is_file() or Path(r).is_file()
         items.append(
             f"[{r}]({r})" + ("" if exists else " (missing)") + f" — `hccbench view {directory} {Path(r).stem}`"
         )
-    out.append(Block("ul", items))
-    return out
+    return [Block("ul", items)]
 
 
-def _appendix(cells: list[dict[str, Any]]) -> list[Block]:
-    out = [Block("h", 2, "Appendix: every cell")]
-    out.append(
-        Block("p", f"{len(cells)} cells; metrics with 6 significant digits (full precision: `hccbench export`).")
-    )
-    rows = []
-    for c in cells:
-        ms = "; ".join(f"{k}={fmt(v)}" for k, v in sorted(c["metrics"].items()) if _numeric(v) is not None)
-        if c["status"] != "ok":
-            ms = ms or (c["error"] or "")[:120]
-        rows.append(
-            [
-                c["cell_key"][:16],
-                f"{c['robot']}/{c['task']}",
-                str(c["horizon"]),
-                c["label"],
-                str(c["seed"]),
-                str(c["samples"]),
-                c["status"],
-                ms,
-            ]
-        )
-    out.append(Block("table", ["cell", "stack", "N", "controller", "seed", "runs", "status", "metrics"], rows))
-    return out
-
-
-# ============================================================================================ assembling
-def _meta_sections(
-    directory: Path, cells: list[dict[str, Any]], runs: list[dict[str, Any]]
-) -> tuple[list[Block], dict[str, Any], float]:
-    last = runs[-1] if runs else {}
-    env = last.get("environment") or environment()
-    settings = last.get("settings") or {}
-    n_ok = sum(c["status"] == "ok" for c in cells)
-    meta = [
-        ["hccbench", env.get("versions", {}).get("hccbench", "?")],
-        ["date", env.get("date", "?")],
-        ["CPU", f"{env.get('cpu', '?')} ({env.get('cores', '?')} cores)"],
-        ["run by", env.get("run_by", "?")],
-        ["cells", f"{len(cells)} ({n_ok} ok, {len(cells) - n_ok} failed)"],
-        ["store", str(directory / "results.sqlite")],
-        ["report generated", _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds")],
-    ]
-    blocks = [
-        Block("h", 1, f"hccbench report: {directory.name or directory}"),
-        Block("table", ["", ""], meta),
-    ]
-    blocks.append(Block("h", 2, "Contents"))
-    blocks.append(
-        Block(
-            "ul",
-            [
-                f"[{t}](#{_slug(t)})"
-                for t in (
-                    "Description",
-                    "Software",
-                    "Hardware",
-                    "Settings",
-                    "Results by robot and task",
-                    "SDP back-ends",
-                    "Failures",
-                    "Recordings",
-                    "Appendix: every cell",
-                )
-            ],
-        )
-    )
-    blocks.append(Block("h", 2, "Description"))
-    blocks.append(
-        Block(
-            "p",
-            f"Suite `{settings.get('suite', '?')}`: HCC (hierarchical task-space optimal covariance control with "
-            "chance constraints) against prioritised OSC and HQP. Every comparison shares one noise bank (common "
-            "random numbers) between its controllers and simulates the nonlinear robot dynamics. "
-            f"This store holds {len(runs)} invocation(s) of `hccbench run`; the settings below are the latest's.",
-        )
-    )
-    blocks.append(Block("h", 2, "Software"))
-    vrows = [["Python", env.get("python", "?")], ["platform", env.get("platform", "?")]]
-    vrows += [[k, v] for k, v in sorted(env.get("versions", {}).items())]
-    vrows += [[f"SDP back-end {k}", v] for k, v in sorted(env.get("solvers", {}).items())]
-    solver_versions = sorted({(c["solver"], c["solver_version"]) for c in cells if c["solver"]})
-    vrows += [[f"SDP back-end {s} (cells)", v or "?"] for s, v in solver_versions]
-    blas = env.get("blas", {})
-    vrows.append(["BLAS", " ".join(str(blas.get(k, "")) for k in ("name", "version")).strip() or "?"])
-    if blas.get("configuration"):
-        vrows.append(["BLAS configuration", blas["configuration"]])
-    vrows.append(["BLAS threads (client)", str(blas.get("threads (client)", "?"))])
+def settings_blocks(settings: dict[str, Any], cells: list[dict[str, Any]]) -> list[Block]:
+    """The run settings of the latest invocation and the stacks of its plan."""
+    limit = float(settings.get("time_limit") or 1800.0)
+    sdp_limit = settings.get("sdp_time_limit")
     workers = {
         json.dumps(c["info"].get("worker", {}).get("blas_env", {}), sort_keys=True)
         for c in cells
         if c["info"].get("worker")
     }
-    if workers:
-        vrows.append(["BLAS threads (workers)", "; ".join(sorted(workers))])
-    blocks.append(Block("table", ["software", "version"], vrows))
-    blocks.append(Block("h", 2, "Hardware"))
-    blocks.append(
-        Block(
-            "table",
-            ["", ""],
-            [
-                ["CPU", env.get("cpu", "?")],
-                ["cores", str(env.get("cores", "?"))],
-                ["memory (GiB)", str(env.get("memory_gib", "?"))],
-            ],
-        )
-    )
-    blocks.append(Block("h", 2, "Settings"))
-    limit = float(settings.get("time_limit") or 1800.0)
-    sdp_limit = settings.get("sdp_time_limit")
     srows = [
         [
             "executor",
@@ -683,15 +426,17 @@ def _meta_sections(
         ],
         [
             "time limit",
-            f"{limit:g} s per job (one comparison, or one shared SDP preparation); a job over it is "
-            "killed and its cells recorded as `timeout`",
+            f"{num(limit, 's')} per job (one comparison, or one shared SDP preparation); a job over it is"
+            " killed and its cells recorded as `timeout`",
         ],
-        ["SDP time limit", f"{sdp_limit:g} s per solve (back-end)" if sdp_limit else "none beyond the job's"],
+        ["SDP time limit", f"{num(sdp_limit, 's')} per solve (back-end)" if sdp_limit else "none beyond the job's"],
         ["SDP accuracy", str(settings.get("accuracy", "default"))],
         ["recordings", "on" if settings.get("record") else "off"],
         ["SDP cache", "solved policies are kept in `DIR/cache/` and reused by later runs (`--rerun` solves again)"],
     ]
-    blocks.append(Block("table", ["setting", "value"], srows))
+    if workers:
+        srows.append(["BLAS threads (workers)", "; ".join(sorted(workers))])
+    out = [Block("table", ["setting", "value"], srows)]
     stacks = (settings.get("plan") or {}).get("stacks") or {}
     if stacks:
         rows = [
@@ -699,7 +444,7 @@ def _meta_sections(
                 name,
                 d.get("robot", ""),
                 str(d.get("horizon", "")),
-                str(d.get("dt", "")),
+                num(d.get("dt")),
                 ",".join(map(str, d.get("seeds", []))),
                 ",".join(map(str, d.get("samples", []))),
                 ", ".join(d.get("cells", [])),
@@ -707,81 +452,129 @@ def _meta_sections(
             ]
             for name, d in sorted(stacks.items())
         ]
-        blocks.append(
-            Block(
-                "table",
-                ["stack", "robot", "N", "Δt (s)", "seeds", "runs", "controllers", "HCC options"],
-                rows,
-            )
+        out.append(
+            Block("table", ["stack", "robot", "N", "Δt (s)", "seeds", "runs", "controllers", "HCC options"], rows)
         )
-    # failures are charged the largest job time limit any invocation of this store used (qpbenchmark charges
-    # the time limit); an --sdp-time-limit can be tiny, so it is not the charge
-    charge = max([float((r.get("settings") or {}).get("time_limit") or 0.0) for r in runs] + [limit])
-    return blocks, settings, charge
+    return out
 
 
+def appendix_blocks(cells: list[dict[str, Any]]) -> list[Block]:
+    """One row per cell of the store (its metrics: ``hccbench export``)."""
+    rows = [
+        [
+            c["cell_key"][:16],
+            f"{c['robot']}/{c['task']}",
+            str(c["horizon"]),
+            c["label"],
+            str(c["seed"]),
+            str(c["samples"]),
+            c["status"],
+            num(c["prepare_time"]),
+            num(c["sim_time"]),
+        ]
+        for c in cells
+    ]
+    header = ["cell", "stack", "N", "controller", "seed", "runs", "status", "prepare (s)", "simulate (s)"]
+    return [Block("table", header, rows)]
+
+
+# ============================================================================================ assembling
 def build_report(directory: str | os.PathLike[str], plots: bool = True) -> list[Block]:
-    """The report of a results directory as a list of blocks (see :func:`render_markdown`)."""
-    d = Path(directory)
-    with Store(d, create=False) as store:
-        cells = store.cells()
-        runs = store.runs()
-        blocks, _settings, limit = _meta_sections(d, cells, runs)
-        if plots and cells:
-            from hccbench.report_plots import write_plots
-
-            pl = write_plots(store, cells, d)
-        else:
-            pl = {"terminal": {}, "variance": {}}
-    res = _results_section(cells)
-    # interleave the per-stack plots after each stack's table
-    merged: list[Block] = []
-    groups = sorted({group_key(c) for c in cells})
-    titles = {group_title(g): g for g in groups}
-    for bl in res:
-        merged.append(bl)
-        if bl.kind == "table" and merged[-2].kind == "h" and merged[-2].b in titles:
-            g = titles[merged[-2].b]
-            for p in pl["terminal"].get(g, []):
-                merged.append(Block("img", p, f"terminal scatter {g[1]}"))
-            if g in pl["variance"]:
-                merged.append(Block("img", pl["variance"][g], f"terminal variance {g[1]}"))
-    blocks += merged
-    blocks += _sdp_section(cells, limit, pl)
-    blocks += _failures_section(cells)
-    blocks += _recordings_section(cells, d)
-    blocks += _appendix(cells)
-    return blocks
-
-
-def write_report(directory: str | os.PathLike[str], fmt: str = "md") -> Path:
-    """Write ``DIR/report.md`` (or ``report.html``) with its plots under ``DIR/plots/``.
-
-    Args:
-        directory: Output directory of a sweep (must hold ``results.sqlite``).
-        fmt: ``md`` or ``html``.
-
-    Returns:
-        The report's path.
+    """The report of a results directory as a list of blocks (see :mod:`hccbench.document`).
 
     Raises:
         UsageError: No store in the directory.
     """
     d = Path(directory)
-    blocks = build_report(d)
-    if fmt == "html":
-        path = d / "report.html"
-        text = render_html(blocks, f"hccbench report: {d.name}")
-    else:
-        path = d / "report.md"
-        text = render_markdown(blocks)
+    with Store(d, create=False) as store:
+        cells = store.cells()
+        runs = store.runs()
+        gs = groups(store, cells)
+        pl = write_plots(store, gs, cells, d) if plots and cells else {}
+    last = runs[-1] if runs else {}
+    env = last.get("environment") or environment()
+    settings = last.get("settings") or {}
+    # failures are charged the largest job time limit any invocation of this store used (qpbenchmark charges the
+    # time limit); an --sdp-time-limit can be tiny, so it is not the charge
+    limit = max(
+        [float((r.get("settings") or {}).get("time_limit") or 0.0) for r in runs]
+        + [float(settings.get("time_limit") or 1800.0)]
+    )
+    rows = headline(gs)
+    head, verdicts, legend = headline_blocks(gs, rows)
+    n_ok = sum(c["status"] == "ok" for c in cells)
+    cell_versions = sorted({(c["solver"], c["solver_version"]) for c in cells if c["solver"]})
+    fields = {
+        "name": d.resolve().name,
+        "suite": settings.get("suite", "?"),
+        "n_cells": len(cells),
+        "n_ok": n_ok,
+        "n_failed": len(cells) - n_ok,
+        "n_groups": len(gs),
+        "date": env.get("date", "?"),
+        "legend": f"Short labels: {legend}." if legend else "",
+    }
+    blocks = {
+        "headline": head,
+        "verdicts": verdicts,
+        "results": results_blocks(gs, pl),
+        "diagnostics": diagnostics_blocks(gs),
+        "backends": backends_blocks(cells, limit, pl),
+        "failures": failures_blocks(cells),
+        "recordings": recordings_blocks(cells, d),
+        "settings": settings_blocks(settings, cells),
+        "provenance": provenance_blocks(env, [(f"SDP back-end {s} (cells)", v or "?") for s, v in cell_versions]),
+        "appendix": appendix_blocks(cells),
+    }
+    return from_template(load_template(TEMPLATE), fields, blocks)
+
+
+def _write(path: Path, text: str) -> None:
     tmp = path.with_suffix(path.suffix + ".tmp")
     tmp.write_text(text, encoding="utf-8")
     os.replace(tmp, path)
-    return path
+
+
+def write_report(directory: str | os.PathLike[str], formats: str | Sequence[str] = FORMATS) -> Path:
+    """Write ``DIR/report.md`` and ``DIR/report.html`` (by default both) with their plots under ``DIR/plots/``.
+
+    The HTML page embeds its plots, so it shows them wherever it is opened.
+
+    Args:
+        directory: Output directory of a sweep (must hold ``results.sqlite``).
+        formats: ``"md"``, ``"html"``, or several of them.
+
+    Returns:
+        The HTML report's path when it was written, else the Markdown's.
+
+    Raises:
+        UsageError: No store in the directory.
+        ValueError: An unknown format.
+    """
+    fs = [formats] if isinstance(formats, str) else list(formats)
+    bad = [f for f in fs if f not in FORMATS]
+    if bad or not fs:
+        raise ValueError(f"unknown report format {bad} (valid: {', '.join(FORMATS)})")
+    d = Path(directory)
+    blocks = build_report(d)
+    out: dict[str, Path] = {}
+    if "md" in fs:
+        out["md"] = d / "report.md"
+        _write(out["md"], render_markdown(blocks))
+    if "html" in fs:
+        out["html"] = d / "report.html"
+        _write(out["html"], render_html(blocks, f"hccbench report: {d.resolve().name}", d))
+    return out.get("html", out.get("md", d / "report.md"))
 
 
 def report_command(args: argparse.Namespace) -> int:
-    """``hccbench report DIR [--format md|html]``: print the path of the written report."""
-    print(write_report(args.dir, getattr(args, "format", "md")))
+    """``hccbench report DIR [--format md|html]``: write the report(s) and print their paths.
+
+    Without ``--format`` (or with ``both``) both files are written.
+    """
+    f = getattr(args, "format", None)
+    formats = FORMATS if f in (None, "both") else (f,)
+    write_report(args.dir, formats)
+    for ext in formats:
+        print(Path(args.dir) / f"report.{ext}")
     return 0

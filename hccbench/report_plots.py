@@ -1,169 +1,211 @@
 """PNG plots of a sweep report (matplotlib, Agg backend), written under ``DIR/plots/``.
 
-Per stack (robot, task, horizon, runs): the terminal task positions of every controller (first seed, runs that
-did not diverge; 2-D scatter of the first two axes with the goal and the ``Σ^d`` ellipse at the chance level
-around the noise-free reference, i.e. the HCC terminal target, or a strip plot for 1-D tasks), and the
-Monte-Carlo terminal variance per axis and controller (from the stored samples, ``ddof = 1``, mean over the
-seeds, log scale) against the ``Σ^d`` diagonal. For the SDP back-ends: the preparation time per problem and
-the Dolan-Moré performance profile (:func:`hccbench.report.performance_profile`).
+Per stack: the terminal task positions of every controller over *all* seeds (the runs that did not diverge;
+a 2-D scatter of the task's first two axes with the goal and the ``Σ^d`` ellipse at the chance level ``η``
+around the HCC target ``μ^d_{i,N}``, or a strip plot for 1-D tasks), and the Monte-Carlo terminal variance
+per axis and controller, pooled over the seeds, with its 95 % chi-square interval as error bars, against the
+``Σ^d`` diagonal (one panel per task, log scale, in the task's unit squared). For the SDP back-ends: the
+preparation time per problem and the Dolan-Moré performance profile (:mod:`hccbench.backend_stats`).
+
+Colours, markers and short labels come from :mod:`hccbench.style` (the same in every plot, recording and docs
+image); a note under each figure gives the full configuration behind a shortened label.
 """
 
 from __future__ import annotations
 
 import math
 import re
-import warnings
-from collections import defaultdict
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+from matplotlib.figure import Figure
+from scipy.stats import chi2
 
-from hccbench.report import group_key, label_order, performance_profile, sdp_problems
+from hccbench import style
+from hccbench.backend_stats import performance_profile, problem_times, sdp_problems
+from hccbench.cellgroups import Group, group_name
+from hccbench.fmt import squared
+from hccbench.metrics import PoolTask
 from hccbench.store import Store
 
-Group = tuple[str, str, int, int, str]
+DPI = 110
+NOTE_FONTSIZE = 7
 
 
 def _safe(text: str) -> str:
     return re.sub(r"[^\w\-]+", "_", text)
 
 
-def _save(fig: Any, path: Path, directory: Path) -> str:
-    import matplotlib.pyplot as plt
-
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+def _save(fig: Any, path: Path, directory: Path, note: str = "") -> str:
+    if note:
+        fig.text(0.01, 0.005, note, fontsize=NOTE_FONTSIZE, ha="left", va="bottom", wrap=True, color="0.3")
+        fig.tight_layout(rect=(0.0, 0.06, 1.0, 1.0))
+    else:
+        fig.tight_layout()
+    fig.savefig(path, dpi=DPI)
     return str(path.relative_to(directory))
 
 
-def _log_axis(ax: Any, which: str, values: Any) -> None:
+def _log_axis(ax: Any, values: Any) -> None:
     """Log scale when there is something positive to show (matplotlib refuses an all-NaN log axis)."""
     v = np.asarray(values, dtype=float)
     if np.any(np.isfinite(v) & (v > 0)):
-        (ax.set_yscale if which == "y" else ax.set_xscale)("log")
+        ax.set_yscale("log")
 
 
-def _ellipse(ax: Any, center: np.ndarray, cov: np.ndarray, eta: float) -> None:
-    """The ``η`` confidence ellipse ``{x : (x − c)ᵀ Σ^{-1} (x − c) ≤ χ²_2(η)}``."""
-    from scipy.stats import chi2
+def axis_label(task: str, axis: str, unit: str) -> str:
+    """``x (m)`` for Cartesian axes, ``cart q0 (m)`` for joint axes."""
+    name = axis if axis in ("x", "y", "z") else f"{task} {axis}"
+    return f"{name} ({unit})" if unit else name
 
+
+def confidence_ellipse(center: np.ndarray, cov: np.ndarray, eta: float, points: int = 100) -> np.ndarray:
+    """Outline (2, points) of ``{x : (x − c)ᵀ Σ^{-1} (x − c) ≤ χ²_2(η)}``."""
     r = math.sqrt(chi2.ppf(eta, 2))
     ev, V = np.linalg.eigh(0.5 * (cov + cov.T))
-    th = np.linspace(0, 2 * np.pi, 100)
-    pts = center[:, None] + V @ (r * np.sqrt(np.maximum(ev, 0))[:, None] * np.vstack([np.cos(th), np.sin(th)]))
-    ax.plot(pts[0], pts[1], "k-", lw=1, label=f"Σ^d ({eta:g}) around osc w/o")
+    th = np.linspace(0, 2 * np.pi, points)
+    return center[:, None] + V @ (r * np.sqrt(np.maximum(ev, 0))[:, None] * np.vstack([np.cos(th), np.sin(th)]))
+
+
+def _legend(ax: Any) -> None:
+    ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0), frameon=False)
 
 
 def terminal_scatter(
-    samples: dict[str, dict[str, np.ndarray]], task: dict[str, Any], title: str, path: Path, directory: Path
+    samples: dict[str, np.ndarray],
+    task: PoolTask,
+    units: list[str],
+    target: np.ndarray | None,
+    title: str,
+    path: Path,
+    directory: Path,
 ) -> str:
-    """Terminal positions of one task for every controller (``samples``: label -> task -> (S', n_i))."""
-    import matplotlib.pyplot as plt
-
-    name = task["name"]
-    labels = [lab for lab in label_order(samples) if name in samples[lab]]
-    goal = np.asarray(task.get("goal", []), dtype=float)
-    fig, ax = plt.subplots(figsize=(8.0, 4.5) if goal.size >= 2 else (8.0, 1.2 + 0.5 * len(labels)))
+    """Terminal positions of one task for every controller (``samples``: label -> (S', n_i), all seeds)."""
+    labels = list(samples)
+    short = style.short_labels(labels)
+    two = len(task.axes) >= 2
+    fig = Figure(figsize=(8.0, 4.8) if two else (8.0, 1.6 + 0.45 * len(labels)))
+    ax = fig.subplots()
     for j, lab in enumerate(labels):
-        a = samples[lab][name]
+        a = samples[lab]
         single = a.shape[0] == 1
-        style = {"s": 60 if single else 8, "alpha": 1.0 if single else 0.5, "marker": "x" if single else "o",
-                 "zorder": 4 if single else 2}  # fmt: skip
-        if a.shape[1] >= 2:
-            ax.scatter(a[:, 0], a[:, 1], label=lab, **style)
-        else:
-            ax.scatter(a[:, 0], np.full(a.shape[0], j), label=lab, **style)
-    if goal.size >= 2:
-        ax.plot(goal[0], goal[1], "k*", ms=12, label="goal")
-    elif goal.size == 1:
-        ax.axvline(goal[0], color="k", ls="--", label="goal")
-    ref = samples.get("osc w/o", {}).get(name)
-    sig = np.asarray(task.get("sigma_d", []), dtype=float)
-    if ref is not None and ref.shape[0] and sig.ndim == 2 and sig.shape[0] >= 2:
-        _ellipse(ax, ref[0, :2], sig[:2, :2], float(task.get("eta", 0.99)))
-    ax.set_title(title)
-    ax.set_xlabel(f"{name}[0]")
-    ax.set_ylabel(f"{name}[1]" if goal.size >= 2 else "controller")
-    if goal.size < 2:
-        ax.set_yticks(range(len(labels)), labels)
-    ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0))
-    return _save(fig, path, directory)
+        kw = {
+            "color": style.hex_colour(lab),
+            "label": f"{short[lab]} ({a.shape[0]})",
+            "zorder": 4 if single else 2,
+            "s": 70 if single else 10,
+            "alpha": 1.0 if single else 0.45,
+            "marker": "x" if single else style.marker(lab, labels),
+        }
+        ax.scatter(a[:, 0], a[:, 1] if two else np.full(a.shape[0], j), **kw)
+    if two:
+        ax.plot(task.goal[0], task.goal[1], "k*", ms=12, label="goal")
+        if target is not None:
+            e = confidence_ellipse(target[:2], task.sigma_d[:2, :2], task.eta)
+            ax.plot(e[0], e[1], "k-", lw=1, label=rf"$\Sigma^d$ at $\eta$ = {task.eta:g} around $\mu^d$")
+        ax.set_xlabel(axis_label(task.name, task.axes[0], units[0]))
+        ax.set_ylabel(axis_label(task.name, task.axes[1], units[1]))
+    else:
+        ax.axvline(task.goal[0], color="k", ls="--", label="goal")
+        if target is not None:
+            half = math.sqrt(chi2.ppf(task.eta, 1) * task.sigma_d[0, 0])
+            ax.axvspan(
+                target[0] - half,
+                target[0] + half,
+                color="0.85",
+                zorder=0,
+                label=rf"$\Sigma^d$ at $\eta$ = {task.eta:g} around $\mu^d$",
+            )
+        ax.set_yticks(range(len(labels)), [short[lab] for lab in labels])
+        ax.set_xlabel(axis_label(task.name, task.axes[0], units[0]))
+    ax.set_title(title, fontsize=10)
+    _legend(ax)
+    return _save(fig, path, directory, style.legend_note(labels))
 
 
-def variance_bars(
-    var: np.ndarray, labels: list[str], axes: list[str], bounds: list[float], title: str, path: Path, directory: Path
-) -> str:
-    """Grouped bars ``var[label, axis]`` with the ``Σ^d`` diagonal as black ticks."""
-    import matplotlib.pyplot as plt
+def variance_panels(g: Group, labels: list[str], title: str, path: Path, directory: Path) -> str | None:
+    """Pooled terminal variance per axis (bars), 95 % chi-square intervals (error bars), ``Σ^d`` diagonal (ticks)."""
+    tasks = [t for t in g.tasks if t.axes]
+    if not (labels and tasks):
+        return None
+    short = style.short_labels(labels)
+    widths = [max(1, len(t.axes)) for t in tasks]
+    fig = Figure(figsize=(3.0 + 1.6 * sum(widths), 4.0))
+    axs = fig.subplots(1, len(tasks), width_ratios=widths, squeeze=False)
+    w = 0.8 / len(labels)
+    for ax, t in zip(axs[0], tasks):
+        x = np.arange(len(t.axes))
+        shown = []
+        for li, lab in enumerate(labels):
+            pm = g.pooled.get(lab, {})
+            v = np.array([pm.get(f"{t.name}.var_{a}") or np.nan for a in t.axes], dtype=float)
+            ci = [pm.get(f"{t.name}.var_{a}.ci") or [np.nan, np.nan] for a in t.axes]
+            lo = np.array([np.nan if c[0] is None else c[0] for c in ci], dtype=float)
+            hi = np.array([np.nan if c[1] is None else c[1] for c in ci], dtype=float)
+            err = np.vstack([np.clip(v - lo, 0, None), np.clip(hi - v, 0, None)])
+            ax.bar(
+                x + li * w,
+                v,
+                w,
+                color=style.hex_colour(lab),
+                label=short[lab],
+                hatch=["", "//", "..", "xx"][style.variant_index(lab, labels) % 4],
+                edgecolor="white",
+                lw=0,
+            )
+            ax.errorbar(
+                x + li * w, v, yerr=np.where(np.isfinite(err), err, 0.0), fmt="none", ecolor="k", lw=0.8, capsize=2
+            )
+            shown += [*v, *lo, *hi]
+        bounds = np.diag(t.sigma_d)
+        ax.scatter(x + 0.4 - w / 2, bounds, marker="_", s=700, color="k", label=r"$\Sigma^d$ bound", zorder=3)
+        ax.set_xticks(x + 0.4 - w / 2, [axis_label(t.name, a, "") for a in t.axes])
+        _log_axis(ax, [*shown, *bounds])
+        unit = squared(g.units.get(t.name, ""))
+        ax.set_ylabel(f"terminal variance ({unit})" if unit else "terminal variance")
+        ax.set_title(f"task {t.name}", fontsize=9)
+    _legend(axs[0][-1])
+    fig.suptitle(title, fontsize=10)
+    return _save(fig, path, directory, style.legend_note(labels))
 
-    fig, ax = plt.subplots(figsize=(max(5.0, 0.6 * len(axes) * len(labels)) + 3.0, 4))
-    w = 0.8 / max(1, len(labels))
-    x = np.arange(len(axes))
-    for li, lab in enumerate(labels):
-        ax.bar(x + li * w, var[li], w, label=lab)
-    ax.scatter(x + 0.4 - w / 2, bounds, marker="_", s=600, color="k", label="Σ^d bound", zorder=3)
-    ax.set_xticks(x + 0.4 - w / 2, axes)
-    _log_axis(ax, "y", np.concatenate([var.ravel(), np.asarray(bounds, dtype=float)]))
-    ax.set_ylabel("terminal variance")
-    ax.set_title(title)
-    ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0))
-    return _save(fig, path, directory)
 
-
-def _stack_plots(store: Store, g: Group, ok: list[dict[str, Any]], pdir: Path, directory: Path) -> tuple[list, Any]:
-    stem = _safe(f"{g[0]}_{g[1]}_N{g[2]}_S{g[3]}_{g[4]}")
-    seed0 = min(c["seed"] for c in ok)
-    samples = {c["label"]: store.terminal(c["cell_key"]) for c in ok if c["seed"] == seed0}
-    tasks = (ok[0]["config"].get("stack") or {}).get("tasks") or []
-    paths = [
-        terminal_scatter(
-            samples,
-            t,
-            f"{g[1]}: terminal {t['name']} (seed {seed0})",
-            pdir / f"{stem}_terminal_{i}_{_safe(t['name'])}.png",
-            directory,
-        )  # fmt: skip
-        for i, t in enumerate(tasks)
-    ]
-    labels = [lab for lab in label_order(c["label"] for c in ok) if lab != "osc w/o"]
-    axes = [(t["name"], k) for t in tasks for k in range(len(t.get("goal", [])))]
-    if not (labels and axes):
-        return paths, None
-    var = np.full((len(labels), len(axes)), np.nan)
-    for li, lab in enumerate(labels):
-        per_seed = []
-        for c in ok:
-            if c["label"] == lab:
-                smp = store.terminal(c["cell_key"])
-                per_seed.append(
-                    [np.var(smp[n][:, k], ddof=1) if n in smp and smp[n].shape[0] > 1 else np.nan for n, k in axes]
-                )
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", RuntimeWarning)  # an axis with no value stays NaN
-            var[li] = np.nanmean(np.asarray(per_seed, dtype=float), axis=0)
-    bounds = [float(np.asarray(t["sigma_d"], dtype=float)[k, k]) for t in tasks for k in range(len(t.get("goal", [])))]
-    vpath = variance_bars(
-        var, labels, [f"{n}[{k}]" for n, k in axes], bounds,
-        f"{g[1]} N={g[2]}: Monte-Carlo terminal variance (mean over seeds)", pdir / f"{stem}_variance.png", directory,
-    )  # fmt: skip
-    return paths, vpath
+def _stack_plots(store: Store, g: Group, pdir: Path, directory: Path) -> tuple[list[str], str | None]:
+    stem = _safe(f"{g.key[0]}_{g.key[1]}_N{g.key[2]}_S{g.key[3]}_{g.key[4]}")
+    labels = [lab for lab in g.labels if g.ok(lab)]
+    terms = {lab: [store.terminal(c["cell_key"]) for c in g.ok(lab)] for lab in labels}
+    seeds = sorted({c["seed"] for lab in labels for c in g.ok(lab)})
+    ref = terms.get(style.REFERENCE_LABEL, [{}])[0]
+    hcc = ((g.ok(labels[0])[0].get("config") or {}).get("stack") or {}).get("hcc") or {} if labels else {}
+    paths = []
+    for i, t in enumerate(g.tasks):
+        samples = {
+            lab: np.concatenate([d[t.name] for d in terms[lab] if t.name in d], axis=0)
+            for lab in labels
+            if any(t.name in d for d in terms[lab])
+        }
+        if style.REFERENCE_LABEL in samples:  # the noise-free run is the same in every seed: draw it once
+            samples[style.REFERENCE_LABEL] = samples[style.REFERENCE_LABEL][:1]
+        target = t.goal if hcc.get("target") == "goal" else (ref[t.name][0] if t.name in ref else None)
+        title = f"{group_name(g.key)}: terminal {t.name}, all runs of {len(seeds)} seed(s)"
+        path = pdir / f"{stem}_terminal_{i}_{_safe(t.name)}.png"
+        paths.append(
+            terminal_scatter(samples, t, g.axis_units.get(t.name, [""] * len(t.axes)), target, title, path, directory)
+        )
+    noisy = [lab for lab in labels if lab != style.REFERENCE_LABEL]
+    title = f"{group_name(g.key)}: Monte-Carlo terminal variance, pooled over {len(seeds)} seed(s), 95 % intervals"
+    return paths, variance_panels(g, noisy, title, pdir / f"{stem}_variance.png", directory)
 
 
 def _sdp_plots(cells: list[dict[str, Any]], pdir: Path, directory: Path) -> dict[str, str]:
-    import matplotlib.pyplot as plt
-
     probs = sdp_problems(cells)
     if not probs:
         return {}
     solvers = sorted(probs)
     names = sorted({p for pc in probs.values() for p in pc})
-    times = {
-        s: {p: (float(c["prepare_time"] or 0.0) if c["status"] == "ok" else math.inf) for p, c in probs[s].items()}
-        for s in solvers
-    }
-    fig, ax = plt.subplots(figsize=(max(5.0, 0.5 * len(names) * len(solvers) + 2), 4))
+    times = problem_times(probs)
+    fig = Figure(figsize=(max(5.0, 0.5 * len(names) * len(solvers) + 2), 4))
+    ax = fig.subplots()
     w = 0.8 / len(solvers)
     x = np.arange(len(names))
     all_vals = []
@@ -173,13 +215,14 @@ def _sdp_plots(cells: list[dict[str, Any]], pdir: Path, directory: Path) -> dict
         all_vals += vals
         ax.bar(x + j * w, vals, w, label=s)
     ax.set_xticks(x + 0.4 - w / 2, names, rotation=30, ha="right", fontsize=7)
-    _log_axis(ax, "y", all_vals)
+    _log_axis(ax, all_vals)
     ax.set_ylabel("prepare time (s)")
     ax.set_title("SDP preparation time per problem (failures: no bar)")
     ax.legend(fontsize=7)
     out = {"solve_times": _save(fig, pdir / "sdp_solve_times.png", directory)}
     taus, rho = performance_profile(times)
-    fig, ax = plt.subplots(figsize=(5.5, 4))
+    fig = Figure(figsize=(5.5, 4))
+    ax = fig.subplots()
     for s in solvers:
         ax.step(taus, rho[s], where="post", label=s)
     ax.set_xscale("log")
@@ -192,27 +235,20 @@ def _sdp_plots(cells: list[dict[str, Any]], pdir: Path, directory: Path) -> dict
     return out
 
 
-def write_plots(store: Store, cells: list[dict[str, Any]], directory: Path) -> dict[str, Any]:
+def write_plots(store: Store, gs: list[Group], cells: list[dict[str, Any]], directory: Path) -> dict[str, Any]:
     """Write every plot of a report.
 
     Returns:
         ``{"terminal": {group: [paths]}, "variance": {group: path}, "solve_times": path, "profile": path}``
         with paths relative to ``directory`` (the SDP entries only when SDP cells exist).
     """
-    import matplotlib
-
-    matplotlib.use("Agg")
     pdir = directory / "plots"
     pdir.mkdir(parents=True, exist_ok=True)
     out: dict[str, Any] = {"terminal": {}, "variance": {}}
-    groups: dict[Group, list[dict[str, Any]]] = defaultdict(list)
-    for c in cells:
-        groups[group_key(c)].append(c)
-    for g, gc in sorted(groups.items()):
-        ok = [c for c in gc if c["status"] == "ok"]
-        if ok:
-            out["terminal"][g], v = _stack_plots(store, g, ok, pdir, directory)
+    for g in gs:
+        if any(g.ok(lab) for lab in g.labels) and g.tasks:
+            out["terminal"][g.key], v = _stack_plots(store, g, pdir, directory)
             if v is not None:
-                out["variance"][g] = v
+                out["variance"][g.key] = v
     out.update(_sdp_plots(cells, pdir, directory))
     return out

@@ -84,27 +84,30 @@ def _without_settings(label: str) -> str:
     return label if m is None else m.group("name").strip() + (m.group("solver") or "")
 
 
+def _without_solver(label: str) -> str:
+    m = _LABEL.match(label.strip())
+    return label if m is None else m.group("name").strip() + (m.group("settings") or "")
+
+
 def short_labels(labels: Iterable[str]) -> dict[str, str]:
-    """Short, distinct labels: the controller name, else name[back-end], else that with ``(a)``, ``(b)``, ....
+    """Short, distinct labels: the controller name, else ``name[back-end]``, else ``name{settings}``.
 
     Args:
         labels: The full cell labels shown together (one figure or table).
 
     Returns:
-        ``{full label: short label}``; two different full labels never get the same short one.
+        ``{full label: short label}``; two different full labels never get the same short one (the full label
+        is the last resort).
     """
     labs = list(dict.fromkeys(labels))
     out: dict[str, str] = {}
-    for shorten in (controller_of, _without_settings):
+    for shorten in (controller_of, _without_settings, _without_solver, str):
         cand = {lab: shorten(lab) for lab in labs if lab not in out}
         taken = list(cand.values()) + list(out.values())
         for lab, s in cand.items():
             if taken.count(s) == 1:
                 out[lab] = s
-    rest = [lab for lab in labs if lab not in out]
-    for i, lab in enumerate(rest):
-        out[lab] = f"{_without_settings(lab)} ({chr(ord('a') + i % 26)})"
-    return {lab: out[lab] for lab in labs}
+    return {lab: out.get(lab, lab) for lab in labs}
 
 
 def legend_note(labels: Iterable[str]) -> str:

@@ -1,8 +1,9 @@
-"""Reports: every cell of the store appears with its numbers, aggregates recomputed independently, plots,
-HTML, the statistics helpers against closed forms."""
+"""Reports: the headline and the per-stack tables recomputed independently from the store, pooling over seeds,
+SDP diagnostics, plots, HTML, the statistics helpers against closed forms."""
 
 from __future__ import annotations
 
+import ast
 import math
 import re
 import sqlite3
@@ -12,11 +13,18 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import scipy.linalg
 from scipy import stats
 
-from hccbench import cli
-from hccbench.report import fmt, mean_interval, performance_profile, shifted_geometric_mean, write_report
+from hccbench import cli, fmt
+from hccbench.backend_stats import performance_profile, shifted_geometric_mean
+from hccbench.cellgroups import groups
+from hccbench.document import Block, from_template, render_html, render_markdown
+from hccbench.report import HEADLINE_HEADER, build_report, headline, write_report
+from hccbench.sdp_diagnostics import flatten_diagnostics, level_diagnostics
 from hccbench.store import Store
+
+LEVEL = 0.95
 
 
 def _run(*args: str) -> None:
@@ -37,8 +45,9 @@ def sweep(tmp_path_factory) -> Path:
 
 @pytest.fixture(scope="module")
 def report(sweep) -> str:
-    """The Markdown report of the sweep (written once)."""
-    return write_report(sweep).read_text()
+    """The Markdown report of the sweep (written once, with the HTML beside it)."""
+    assert write_report(sweep) == sweep / "report.html"
+    return (sweep / "report.md").read_text()
 
 
 def _cells(out: Path) -> list[dict]:
@@ -60,93 +69,183 @@ def _table_rows(section: str) -> list[list[str]]:
     return rows
 
 
-def test_every_cell_and_its_numbers(sweep, report):
-    text = report
-    cells = _cells(sweep)
-    assert len(cells) == 10  # 2 seeds × (osc w/o, osc, hqp, hcc, failing hcc)
-    rows = _table_rows(_section(text, "Appendix: every cell"))
-    header, body = rows[0], rows[1:]
-    assert header == ["cell", "stack", "N", "controller", "seed", "runs", "status", "metrics"]
-    by_key = {r[0]: r for r in body}
-    assert len(by_key) == len(cells) == len(body)
-    for c in cells:
-        r = by_key[c["cell_key"][:16]]
-        assert r[1:7] == [f"{c['robot']}/{c['task']}", str(c["horizon"]), c["label"], str(c["seed"]),
-                          str(c["samples"]), c["status"]]  # fmt: skip
-        if c["status"] != "ok":
-            continue
-        printed = dict(kv.split("=", 1) for kv in r[7].split("; "))
-        expected = {
-            k: fmt(v)
-            for k, v in c["metrics"].items()
-            if isinstance(v, bool | int | float) and not (isinstance(v, float) and math.isnan(v))
-        }
-        assert printed == expected  # every scalar metric, and nothing else, at 6 significant digits
+def _pooled_samples(out: Path, label: str, task: str) -> np.ndarray:
+    """The terminal samples of every seed of a label, read with plain sqlite (not through hccbench)."""
+    con = sqlite3.connect(out / "results.sqlite")
+    rows = con.execute(
+        "SELECT s.rows, s.cols, s.data FROM samples s JOIN cells c ON c.cell_key = s.cell_key"
+        " WHERE c.label = ? AND s.task = ? AND c.status = 'ok' ORDER BY c.seed",
+        (label, task),
+    ).fetchall()
+    con.close()
+    return np.concatenate([np.frombuffer(d, dtype="<f8").reshape(r, k) for r, k, d in rows], axis=0)
 
 
-def test_stack_tables_recomputed_from_the_store(sweep, report):
-    text = report
+def _config_tasks(cells: list[dict]) -> list[dict]:
+    return next(c for c in cells if c["status"] == "ok")["config"]["stack"]["tasks"]
+
+
+# ------------------------------------------------------------------------------------------- headline
+def test_headline_numbers_equal_the_store(sweep, report):
     cells = _cells(sweep)
-    table = _table_rows(_section(text, "Results by robot and task"))
+    tasks = _config_tasks(cells)
+    with Store(sweep, create=False) as st:
+        rows = {r.label: r for r in headline(groups(st, cells))}
+    assert set(rows) == {"osc", "hqp", "hcc[clarabel]", "hcc[clarabel]{time_limit=1e-06}"}
+    assert rows["hcc[clarabel]{time_limit=1e-06}"].status == "time_limit"
+    osc = _pooled_samples(sweep, "osc", "ee")
+    assert osc.shape == (16, 2)  # 2 seeds x 8 runs, nothing diverged
+    for lab in ("osc", "hqp", "hcc[clarabel]"):
+        r = rows[lab]
+        ok = [c for c in cells if c["label"] == lab and c["status"] == "ok"]
+        x = _pooled_samples(sweep, lab, "ee")
+        # level-1 variance: trace of the pooled unbiased covariance against OSC's
+        assert r.level1_trace == pytest.approx(np.trace(np.cov(x.T)), rel=1e-12)
+        assert r.level1_ratio == pytest.approx(100 * np.trace(np.cov(x.T)) / np.trace(np.cov(osc.T)), rel=1e-12)
+        assert r.level1_ci[0] <= r.level1_ci[1]
+        # promise: the largest generalized eigenvalue over the tasks, by LAPACK's generalized solver
+        lam = []
+        for t in tasks:
+            s = _pooled_samples(sweep, lab, t["name"])
+            lam.append(scipy.linalg.eigh(np.atleast_2d(np.cov(s.T)), np.asarray(t["sigma_d"]), eigvals_only=True)[-1])
+        assert r.promise == pytest.approx(max(lam), rel=1e-9)
+        assert r.promises == (lab == "hcc[clarabel]")
+        # hierarchy violation: the stored per-seed fractions pooled by their run counts
+        used = [c["metrics"]["used"] for c in ok]
+        hv = sum(round(c["metrics"]["hv_frac.ee>cart"] * n) for c, n in zip(ok, used)) / sum(used)
+        assert r.hv == pytest.approx(hv, abs=1e-12) and r.hv_pair == "ee>cart"
+        lo, hi = stats.beta.ppf([0.025, 0.975], [hv * 16, hv * 16 + 1], [16 - hv * 16 + 1, 16 - hv * 16])
+        assert r.hv_ci == pytest.approx([0.0 if hv == 0 else lo, 1.0 if hv == 1 else hi], rel=1e-9)
+        # chance: per-stage satisfactions averaged with the runs as weights, worst task against its eta
+        worst = None
+        for t in tasks:
+            frac = sum(np.asarray(c["metrics"][f"{t['name']}.chance"]) * n for c, n in zip(ok, used)) / sum(used)
+            if worst is None or frac.min() - t["eta"] < worst[0]:
+                worst = (frac.min() - t["eta"], frac.min(), t["name"])
+        assert r.chance == pytest.approx(worst[1], abs=1e-12) and r.chance_task == worst[2]
+        assert r.diverged == sum(c["metrics"]["diverged"] for c in ok) and r.samples == 16
+        assert r.prepare == max(c["prepare_time"] for c in ok)
+    # the printed table says the same, in the one number format
+    table = _table_rows(_section(report, "Headline"))
+    assert table[0] == HEADLINE_HEADER
+    body = {row[1]: row for row in table[1:]}
+    assert set(body) == {"osc", "hqp", "hcc", "hcc{time_limit=1e-06}"}  # short labels
+    assert body["hcc{time_limit=1e-06}"][2] == "failed: time_limit"
+    h = rows["hcc[clarabel]"]
+    assert fmt.with_ci(h.level1_ratio, h.level1_ci, "%") in body["hcc"][2]
+    assert body["hcc"][3].endswith(fmt.with_ci(h.promise, h.promise_ci))
+    assert body["hcc"][6] == "0/16" and body["hcc"][7] == fmt.num(h.prepare)
+    assert body["osc"][2] == f"tr Σ̂_N = {fmt.num(rows['osc'].level1_trace, 'm²')}"
+    assert table[1][0] == "dipc_paper N=6" and all(row[0] == "" for row in table[2:])
+
+
+def test_one_seed_pooled_is_the_stored_metrics(sweep):
+    cells = [c for c in _cells(sweep) if c["seed"] == 0]
+    with Store(sweep, create=False) as st:
+        (g,) = groups(st, cells)
+    for lab, pm in g.pooled.items():
+        stored = g.ok(lab)[0]["metrics"]
+        skip = (".var_ratio_",) if lab == "osc w/o" else ()  # the reference has no ratio to itself
+        diff = {k for k, v in stored.items() if not any(s in k for s in skip) and pm.get(k, "missing") != v}
+        assert diff == set(), lab
+
+
+def test_headline_comes_first_with_a_verdict(report):
+    assert report.index("## Headline") < report.index("## Contents") < report.index("## Results by robot and task")
+    verdict = next(line for line in _section(report, "Headline").splitlines() if line.startswith("- **dipc_paper"))
+    assert "lowest level-1 variance" in verdict or "no controller has a lower" in verdict
+    assert "hcc's promise" in verdict
+    assert "Student-t interval over seeds" not in report and "±" not in report
+
+
+# ------------------------------------------------------------------------------------------- full tables
+def test_stack_table_pools_the_seeds_with_units(sweep, report):
+    table = _table_rows(_section(report, "Results by robot and task"))
     header = table[0]
-    assert header[0] == "metric" and header[1:3] == ["osc w/o", "osc"]
-    rows = {r[0]: r[1:] for r in table[1:]}
-    for j, lab in enumerate(header[1:]):
-        mine = [c for c in cells if c["label"] == lab]
-        ok = [c for c in mine if c["status"] == "ok"]
-        assert rows["cells ok / total"][j] == f"{len(ok)} / {len(mine)}"
-        for name in ("ee.var_x", "cart.l2_goal", "ee.var_ratio_x", "hv_frac.ee>cart"):
-            vals = [c["metrics"].get(name) for c in ok]
-            vals = [v for v in vals if isinstance(v, int | float)]
-            entry = rows[name][j]
-            if not vals:
-                assert entry == "–"
-                continue
-            # two seeds: the mean over seeds ± the Student-t half-width over seeds
-            mean = float(np.mean(vals))
-            assert entry.startswith(fmt(mean)), (lab, name, entry)
-            if len(vals) == 2 and vals[0] != vals[1]:
-                lo, hi = stats.t.interval(0.95, 1, loc=mean, scale=np.std(vals, ddof=1) / math.sqrt(2))
-                assert f"± {(hi - lo) / 2:.2g}" in entry
+    assert header[:4] == ["metric", "unit", "osc w/o", "osc"]
+    rows = {r[0]: r for r in table[1:]}
+    assert rows["ee.var_x"][1] == "m²" and rows["ee.mean_z"][1] == "m" and rows["cart.mean_q0"][1] == "m"
+    assert rows["ee.var_ratio_x"][1] == "%" and rows["prepare_time"][1] == "s"
+    assert "**task ee** (level 1, η = 0.990)" in rows and "**task cart** (level 2, η = 0.990)" in rows
+    for lab in ("osc", "hqp", "hcc[clarabel]"):
+        x = _pooled_samples(sweep, lab, "ee")[:, 0]
+        n = x.size
+        var = x.var(ddof=1)
+        ci = ((n - 1) * var / stats.chi2.ppf(0.975, n - 1), (n - 1) * var / stats.chi2.ppf(0.025, n - 1))
+        assert rows["ee.var_x"][header.index(lab)] == fmt.with_ci(var, ci)
+        m = x.mean()
+        half = stats.t.ppf(0.975, n - 1) * x.std(ddof=1) / math.sqrt(n)
+        assert rows["ee.mean_x"][header.index(lab)] == fmt.with_ci(m, (m - half, m + half))
+    ok = [c for c in _cells(sweep) if c["status"] == "ok"]
+    for lab in header[2:]:
+        mine = [c for c in _cells(sweep) if c["label"] == lab]
+        assert rows["cells ok / total"][header.index(lab)] == f"{sum(c['status'] == 'ok' for c in mine)} / {len(mine)}"
+    assert rows["clip_events"][header.index("osc")] == str(
+        sum(c["metrics"]["clip_events"] for c in ok if c["label"] == "osc")
+    )
 
 
-def test_sdp_table_and_failures(sweep, report):
-    text = report
+def test_sdp_diagnostics_backends_and_failures(sweep, report):
     cells = _cells(sweep)
-    sdp = _table_rows(_section(text, "SDP back-ends"))
-    summary = {r[0]: r for r in sdp[1:] if r[0] == "clarabel"}
-    row = summary["clarabel"]
-    # two problems (hcc, and hcc with the 1 µs limit), one per shared SDP whatever the seed
+    diag = _table_rows(_section(report, "SDP diagnostics"))
+    hcc = next(c for c in cells if c["label"] == "hcc[clarabel]" and c["seed"] == 0)
+    levels = level_diagnostics(hcc["info"], ["ee", "cart"])
+    assert [lev.task for lev in levels] == ["ee", "cart"]
+    mine = [r for r in diag[1:] if r[1] == "hcc[clarabel]" or r[1] == "hcc"]
+    for r, lev in zip(mine, levels):
+        assert r[2] == lev.task and r[5] == fmt.num(lev.iterations) and r[10] == fmt.num(lev.psd_min_eig)
+        assert r[8] == (fmt.num(lev.objective) if lev.ok else "–")  # no cost for a status other than ok
+    sdp = _table_rows(_section(report, "SDP back-ends"))
+    row = next(r for r in sdp[1:] if r[0] == "clarabel")
     probs = {}
     for c in sorted((c for c in cells if c["solver"] == "clarabel"), key=lambda c: c["seed"]):
         probs.setdefault(c["label"], c)
     assert len(probs) == 2
     ok = [c for c in probs.values() if c["status"] == "ok"]
-    assert row[2] == "2" and row[3] == f"{100 * len(ok) / 2:.0f} % ({len(ok)}/2)"
+    assert row[2] == "2" and row[3] == f"{fmt.num(100 * len(ok) / 2)} % ({len(ok)}/2)"
     charged = [c["prepare_time"] if c["status"] == "ok" else 1800.0 for c in probs.values()]
     sgm = math.exp(np.mean(np.log(np.asarray(charged) + 1.0))) - 1.0  # shift 1 s, failures at the limit
-    assert row[4] == fmt(sgm) and row[5] == "1"
-    fails = _table_rows(_section(text, "Failures"))[1:]
-    failed = [c for c in cells if c["status"] != "ok"]
-    assert len(fails) == len(failed) == 2
+    assert row[4] == fmt.num(sgm) and row[5] == "1.00"
+    fails = _table_rows(_section(report, "Failures"))[1:]
+    assert len(fails) == sum(c["status"] != "ok" for c in cells) == 2
     assert all(f[1] == "hcc[clarabel]{time_limit=1e-06}" and f[3] == "time_limit" and f[4] for f in fails)
 
 
+def test_level_diagnostics_adapter_schemas():
+    hcc_info = {"tasks": {"b": {"status": "inaccurate", "objective": 3.0, "iterations": 7,
+                                "solver": {"backend": "clarabel", "psd_min_eig": -1e-9, "eq_residual": 0.0}},
+                          "a": {"status": "optimal", "objective": 2.0, "setup_time": 0.1}}}  # fmt: skip
+    levels = level_diagnostics(hcc_info, ["a", "b"])
+    assert [lev.task for lev in levels] == ["a", "b"]
+    assert levels[0].objective == 2.0 and levels[0].setup_time == 0.1
+    assert levels[1].objective is None and levels[1].psd_min_eig == -1e-9 and levels[1].method == "clarabel"
+    fast_info = {"tasks": [{"name": "ee", "solver_status": "optimal", "method": "riccati-dual", "dual_gap": 7e-8,
+                            "objective": float("nan"), "solver_setup_time": 0.0, "accepted": True}]}  # fmt: skip
+    (lev,) = level_diagnostics({"base_info": fast_info})  # hcc-iter wraps its base formulation
+    assert lev.dual_gap == 7e-8 and lev.objective is None and lev.accepted is True
+    flat = flatten_diagnostics(fast_info)
+    assert flat["sdp.ee.dual_gap"] == 7e-8 and flat["sdp.ee.status"] == "optimal" and "sdp.ee.objective" not in flat
+    assert level_diagnostics({"qp_failures": 0}) == [] and level_diagnostics(None) == []
+
+
+# ------------------------------------------------------------------------------------------- files
 def test_plots_and_html(sweep, report):
-    text = report
-    images = re.findall(r"!\[[^\]]*\]\(([^)]+)\)", text)
-    assert any("terminal" in p for p in images) and any("variance" in p for p in images)
+    images = re.findall(r"!\[[^\]]*\]\(([^)]+)\)", report)
+    assert sum("terminal" in p for p in images) == 2 and sum("variance" in p for p in images) == 1
     assert "plots/sdp_solve_times.png" in images and "plots/sdp_performance_profile.png" in images
     for p in images:
         assert (sweep / p).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
-    html = write_report(sweep, "html").read_text()
+    html = (sweep / "report.html").read_text()
     assert html.startswith("<!DOCTYPE html>") and html.rstrip().endswith("</html>")
+    assert html.count("<img src='data:image/png;base64,") == len(images)  # self-contained
+    assert "<table id='headline'>" in html
     for c in _cells(sweep):
-        assert c["cell_key"][:16] in html
-    for heading in ("Software", "Hardware", "Settings", "Failures", "Recordings"):
-        assert f"## {heading}" in text
+        assert c["cell_key"][:16] in html and c["cell_key"][:16] in report
+    for heading in ("Software", "Hardware", "Settings", "Failures", "Recordings", "SDP diagnostics"):
+        assert f"## {heading}" in report
     for needle in ("numpy", "scipy", "pin", "clarabel", "BLAS", "BLAS threads (workers)", "CPU", "time limit"):
-        assert needle in text
+        assert needle in report
+    assert "@" not in _section(report, "Hardware")  # no user@host
 
 
 def test_recordings_are_linked(sweep, report):
@@ -161,8 +260,8 @@ def test_recordings_are_linked(sweep, report):
 
 
 def test_report_command(sweep, report, tmp_path, capsys):
-    assert cli.main(["report", str(sweep)]) == 0
-    assert capsys.readouterr().out.strip() == str(sweep / "report.md")
+    assert cli.main(["report", str(sweep), "--format", "html"]) == 0
+    assert capsys.readouterr().out.strip() == str(sweep / "report.html")
     assert cli.main(["report", str(tmp_path / "empty")]) == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "no results store" in err
@@ -175,6 +274,55 @@ def test_export_matches_store(sweep):
     con.close()
     lines = (sweep / "results.csv").read_text().splitlines()
     assert len(lines) == n + 1
+
+
+def test_report_without_plots_is_blocks(sweep):
+    blocks = build_report(sweep, plots=False)
+    assert not any(b.kind == "img" for b in blocks)
+    assert next(b for b in blocks if b.kind == "table").id == "headline"
+
+
+# ------------------------------------------------------------------------------------------- templates
+def test_template_blocks_and_missing_values():
+    text = "# T ${x}\n\n## A\n\n${contents}\n\n- one\n- two ${x}\n\n${tab}\n\n> small ${x}\n\n## B\n\nend"
+    blocks = from_template(text, {"x": 3}, {"tab": [Block("table", ["a"], [["1"]])]})
+    kinds = [b.kind for b in blocks]
+    assert kinds == ["h", "h", "ul", "ul", "table", "note", "h", "p"]
+    assert blocks[0].b == "T 3" and blocks[2].a == ["[B](#b)"] and blocks[3].a == ["one", "two 3"]
+    md = render_markdown(blocks)
+    assert "| a |" in md and "> small 3" in md
+    html = render_html(blocks, "t")
+    assert '<li><a href="#b">B</a></li>' in html and "<p class='note'>small 3</p>" in html
+    with pytest.raises(KeyError):
+        from_template("${missing}", {}, {})
+    with pytest.raises(KeyError):
+        from_template("text ${missing}", {}, {})
+
+
+def test_no_import_cycle_in_the_report_layer():
+    # the report layer imports downwards only: plots and sections never import the report that uses them
+    root = Path(__file__).resolve().parents[1] / "hccbench"
+    layer = ["report", "report_plots", "report_sections", "cellgroups", "backend_stats", "document", "fmt", "style",
+             "jsonable", "sdp_diagnostics", "metrics"]  # fmt: skip
+    imports = {}
+    for mod in layer:
+        tree = ast.parse((root / f"{mod}.py").read_text())
+        names = {a.name for n in ast.walk(tree) if isinstance(n, ast.Import) for a in n.names}
+        names |= {n.module for n in ast.walk(tree) if isinstance(n, ast.ImportFrom) and n.module}
+        names |= {f"hccbench.{a.name}" for n in ast.walk(tree) if isinstance(n, ast.ImportFrom)
+                  and n.module == "hccbench" for a in n.names}  # fmt: skip
+        imports[mod] = {x.removeprefix("hccbench.") for x in names if x.startswith("hccbench.")}
+
+    def reach(m: str, seen: set[str]) -> set[str]:
+        for d in imports.get(m, ()):
+            if d not in seen:
+                seen.add(d)
+                reach(d, seen)
+        return seen
+
+    for mod in layer:
+        assert mod not in reach(mod, set()), f"import cycle through hccbench.{mod}"
+    assert "report" not in imports["report_plots"]
 
 
 # ------------------------------------------------------------------------------------------- statistics
@@ -201,11 +349,3 @@ def test_performance_profile_by_hand():
     j = int(np.searchsorted(taus, 2.0))
     assert rho["b"][j] == 1.0 and rho["a"][-1] == pytest.approx(2 / 3)
     assert np.all(np.diff(rho["a"]) >= 0) and np.all(np.diff(rho["b"]) >= 0)
-
-
-def test_mean_interval_is_students_t():
-    x = [1.0, 2.0, 4.0, 8.0]
-    m, hw = mean_interval(x)
-    lo, hi = stats.t.interval(0.95, len(x) - 1, loc=np.mean(x), scale=stats.sem(x))
-    assert m == pytest.approx(np.mean(x)) and hw == pytest.approx((hi - lo) / 2)
-    assert math.isnan(mean_interval([3.0])[1]) and mean_interval([3.0])[0] == 3.0

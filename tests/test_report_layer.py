@@ -104,6 +104,7 @@ def test_short_labels_are_distinct_and_explained():
     assert short["osc"] == "osc" and short["osc w/o"] == "osc w/o"
     assert short["hcc-fast[clarabel]{hierarchy=state}"] == "hcc-fast"
     assert short["hcc[clarabel]"] == "hcc[clarabel]" and short["hcc[scs]"] == "hcc[scs]"
+    assert short["hcc-sf[clarabel]"] == "hcc-sf" and short["hcc-sf[clarabel]{margin=1}"] == "hcc-sf{margin=1}"
     assert len(set(short.values())) == len(labels)
     note = style.legend_note(labels)
     assert "hcc-fast = hcc-fast[clarabel]{hierarchy=state}" in note and "osc =" not in note
