@@ -48,7 +48,9 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from hccbench import style
 from hccbench.errors import UsageError
+from hccbench.fmt import num, number
 from hccbench.hcc.chi import chance_radii, chi2_quantile
 from hccbench.robot import Robot, TaskMapSpec
 
@@ -58,21 +60,9 @@ if TYPE_CHECKING:
     from hccbench.results import ControllerRun
     from hccbench.scenario import Scenario
 
-# Controller colours (RGB), in the order of ``runs``; reference grey, goal white, HCC target magenta
-# (the viewer's theme is dark).
-PALETTE: tuple[tuple[int, int, int], ...] = (
-    (31, 119, 180),
-    (255, 127, 14),
-    (44, 160, 44),
-    (214, 39, 40),
-    (148, 103, 189),
-    (140, 86, 75),
-    (227, 119, 194),
-    (23, 190, 207),
-    (188, 189, 34),
-    (127, 127, 127),
-)
-REFERENCE_RGB = (110, 110, 110)
+# Controller colours come from hccbench.style (the report's plots use the same); the noise-free reference is
+# grey, the goal white, the HCC target magenta (the viewer's theme is dark).
+REFERENCE_RGB = style.REFERENCE
 GOAL_RGB = (235, 235, 235)
 TARGET_RGB = (200, 0, 200)
 GHOST_ALPHA = 110  # of 255
@@ -81,6 +71,9 @@ ELLIPSE_POINTS = 48  # outline vertices per ellipse
 # Radii below are negative: Rerun reads them as UI points (screen size), so markers suit any robot's scale.
 BAND_SIGMAS = 2.0  # the time-series band is mean ± 2σ
 APPLICATION_ID = "hccbench"
+FOV_Y_DEG = 45.0  # vertical field of view assumed for the 3-D view's perspective camera
+ASPECT = 1.6  # width / height of the 3-D view in the default layout (3/5 of a 16:10 window, top 3/5)
+FILL = 1.15  # the robot's bounding box fills 1/FILL of the view
 
 
 # ---------------------------------------------------------------------------------------------- math
@@ -263,7 +256,7 @@ def _controller_stats(scenario: Scenario, runs: Mapping[str, ControllerRun], max
     labels = list(runs)
     slugs = unique_slugs(labels)
     out = []
-    for i, (label, sl) in enumerate(zip(labels, slugs)):
+    for label, sl in zip(labels, slugs):
         run = runs[label]
         if run.status != "ok" or run.rollouts is None:
             continue
@@ -277,7 +270,7 @@ def _controller_stats(scenario: Scenario, runs: Mapping[str, ControllerRun], max
             _Stats(
                 label=label,
                 slug=sl,
-                rgb=PALETTE[i % len(PALETTE)],
+                rgb=style.rgb(label),
                 valid=valid,
                 q_mean=X[..., :n].mean(axis=0),
                 task_mean=[m for m, _ in moments],
@@ -678,12 +671,8 @@ def _log_terminal(
 
 
 def _fmt(v: Any) -> str:
-    if isinstance(v, bool | np.bool_):
-        return str(bool(v))
-    if isinstance(v, int | np.integer):
-        return str(int(v))
-    if isinstance(v, float | np.floating):
-        return f"{float(v):.4g}"
+    if isinstance(v, bool | np.bool_ | int | np.integer | float | np.floating):
+        return number(v)
     if isinstance(v, list | tuple | np.ndarray):
         items = list(np.asarray(v).ravel()) if isinstance(v, np.ndarray) else list(v)
         return "[" + ", ".join(_fmt(x) for x in items[:8]) + (", …" if len(items) > 8 else "") + "]"
@@ -722,8 +711,7 @@ def summary_markdown(
         "| controller | colour | status | runs | diverged | prepare (s) | simulate (s) | message |",
         "|---|---|---|---|---|---|---|---|",
     ]
-    for i, (label, run) in enumerate(runs.items()):
-        rgb = PALETTE[i % len(PALETTE)]
+    for label, run in runs.items():
         S = dv = "–"
         if run.rollouts is not None:
             S, dv = str(run.rollouts.X.shape[0]), str(int(np.sum(run.rollouts.diverged)))
@@ -731,8 +719,8 @@ def summary_markdown(
         if run.status == "ok" and run.rollouts is not None and bool(np.all(run.rollouts.diverged)):
             msg = (msg + "; " if msg else "") + "every run diverged: nothing drawn"
         lines.append(
-            f"| {label} | rgb{rgb} | {run.status} | {S} | {dv} | {run.prepare_time:.3g} |"
-            f" {run.sim_time:.3g} | {_fmt(msg)} |"
+            f"| {label} | {style.colour_name(label)} {style.hex_colour(label)} | {run.status} | {S} | {dv} |"
+            f" {num(run.prepare_time)} | {num(run.sim_time)} | {_fmt(msg)} |"
         )
     if metrics:
         flat = {lab: _flatten(m) for lab, m in metrics.items()}
@@ -752,24 +740,19 @@ def summary_markdown(
         "",
         "Reference robot (full meshes): the noise-free OSC rollout; tinted ghosts: each controller's mean q.",
         "Diverged runs are left out of every statistic and drawing.",
+        "Time series: thick = Monte-Carlo mean, thin = mean ± 2σ, faint = HCC's predicted mean ± 2σ;",
+        "grey = noise-free reference, white = goal; hover a line for its name.",
     ]
     return "\n".join(lines) + "\n"
 
 
-def eye_pose(scenario: Scenario) -> tuple[tuple[float, float, float], tuple[float, float, float]]:
-    """Camera position and look target (m) framing the robot base and the reference end-effector path.
-
-    The eye looks at the centre ``c`` of the bounding box of the joints and the end-effector path along the
-    reference rollout from ``c + f D u``, with ``D`` the box diagonal (at least 0.6 m); for a planar robot
-    ``u`` is perpendicular to its plane (``-y`` for the x-z DIPC, slightly raised) and ``f = 0.8``, else
-    ``u = (1.2, -1, 0.8)/‖·‖`` and ``f = 1.3``.
-    """
+def _bounding_box(scenario: Scenario) -> tuple[np.ndarray, np.ndarray]:
+    """Lower and upper corners (m) of the joints' and the end effector's positions along the reference."""
     import pinocchio as pin
 
     spec3, _ = _ee_spec(scenario)
     robot = scenario.robot
-    n = robot.n
-    Q = scenario.X_ref[:, :n] if scenario.X_ref.size else scenario.q_mean[None]
+    Q = scenario.X_ref[:, : robot.n] if scenario.X_ref.size else scenario.q_mean[None]
     data = robot.model.createData()
     pts = [np.zeros((1, 3))]
     for q in Q[:: max(1, len(Q) // 6)]:  # a few configurations suffice for a bounding box
@@ -778,36 +761,58 @@ def eye_pose(scenario: Scenario) -> tuple[tuple[float, float, float], tuple[floa
     if spec3 is not None:
         pts.append(_positions3(robot, spec3, Q))
     P = np.vstack(pts)
-    lo, hi = P.min(axis=0), P.max(axis=0)
+    return P.min(axis=0), P.max(axis=0)
+
+
+def eye_pose(scenario: Scenario) -> tuple[tuple[float, float, float], tuple[float, float, float]]:
+    """Camera position and look target (m) so that the robot and its reference motion fill the 3-D view.
+
+    The eye looks at the centre ``c`` of the bounding box ``[lo, hi]`` of the joints and the end-effector path
+    along the reference rollout (:func:`_bounding_box`). For a planar robot it looks straight along the plane's
+    normal (``+y`` for the x-z DIPC) from the distance at which the box's in-plane extent ``(w, h)`` fills the
+    view: ``d = FILL · max(h, w / ASPECT) / (2 tan(FOV_Y / 2))`` in front of the box. Other robots are seen
+    from ``c + d u``, ``u = (1.2, −1, 0.8)/‖·‖``, with ``d`` the same rule applied to the box diagonal.
+    """
+    lo, hi = _bounding_box(scenario)
     c = 0.5 * (lo + hi)
-    D = max(float(np.linalg.norm(hi - lo)), 0.6)
     planar = scenario.robot.planar
+    scale = FILL / (2.0 * np.tan(np.deg2rad(FOV_Y_DEG) / 2.0))
     if planar is not None and len(planar) == 2:
+        normal = ({0, 1, 2} - set(planar)).pop()
+        w, h = (max(float(hi[a] - lo[a]), 0.3) for a in sorted(planar, key=lambda a: a == 2))  # (horizontal, z)
         u = np.zeros(3)
-        u[({0, 1, 2} - set(planar)).pop()] = -1.0
-        u[2] += 0.25
-        dist = 0.8 * D
+        u[normal] = -1.0
+        dist = scale * max(h, w / ASPECT) + 0.5 * float(hi[normal] - lo[normal])
     else:
         u = np.array([1.2, -1.0, 0.8])
-        dist = 1.3 * D
-    u /= np.linalg.norm(u)
+        u /= np.linalg.norm(u)
+        dist = scale * max(float(np.linalg.norm(hi - lo)), 0.6)
     eye = c + dist * u
     return (float(eye[0]), float(eye[1]), float(eye[2])), (float(c[0]), float(c[1]), float(c[2]))
 
 
+def colour_key(runs: Mapping[str, ControllerRun]) -> str:
+    """One Markdown line naming each controller's colour (the time-series views hide their crowded legends)."""
+    return "Colours as in the report: " + " · ".join(f"**{lab}** {style.colour_name(lab)}" for lab in runs)
+
+
 def default_blueprint(scenario: Scenario) -> Any:
     """The default layout: 3-D and terminal 2-D views on the left, task series and metrics on the right.
+
+    Time-series views hide their legends (with several controllers they covered most of the plot); the colour
+    key is a small text view above them (``/colours``, :func:`colour_key`), and hovering names a series.
 
     Returns:
         A ``rerun.blueprint.Blueprint``.
     """
     import rerun.blueprint as rrb
 
+    hidden = rrb.PlotLegend(visible=False)
     tasks = scenario.stack.tasks
     task_tabs = [
         rrb.Vertical(
             *[
-                rrb.TimeSeriesView(origin=f"/tasks/{slug(t.name)}/{ax}", name=f"{t.name} {ax}")
+                rrb.TimeSeriesView(origin=f"/tasks/{slug(t.name)}/{ax}", name=f"{t.name} {ax}", plot_legend=hidden)
                 for ax in _axis_names(t.map)
             ],
             name=t.name,
@@ -817,9 +822,13 @@ def default_blueprint(scenario: Scenario) -> Any:
     metric_tabs = []
     for t in tasks:
         metric_tabs.append(
-            rrb.TimeSeriesView(origin=f"/metrics/{slug(t.name)}/satisfaction", name=f"{t.name} chance satisfaction")
+            rrb.TimeSeriesView(
+                origin=f"/metrics/{slug(t.name)}/satisfaction", name=f"{t.name} chance satisfaction", plot_legend=hidden
+            )
         )
-        metric_tabs.append(rrb.TimeSeriesView(origin=f"/metrics/{slug(t.name)}/distance", name=f"{t.name} E‖x−μ‖"))
+        metric_tabs.append(
+            rrb.TimeSeriesView(origin=f"/metrics/{slug(t.name)}/distance", name=f"{t.name} E‖x−μ‖", plot_legend=hidden)
+        )
     terminal_tabs = [rrb.Spatial2DView(origin=f"/terminal/{slug(t.name)}", name=f"terminal {t.name}") for t in tasks]
     terminal_tabs.append(rrb.TextDocumentView(origin="/summary", name="summary"))
     position, target = eye_pose(scenario)
@@ -831,7 +840,12 @@ def default_blueprint(scenario: Scenario) -> Any:
                 rrb.Tabs(*terminal_tabs),
                 row_shares=[3, 2],
             ),
-            rrb.Vertical(rrb.Tabs(*task_tabs), rrb.Tabs(*metric_tabs), row_shares=[3, 2]),
+            rrb.Vertical(
+                rrb.TextDocumentView(origin="/colours", name="colours"),
+                rrb.Tabs(*task_tabs),
+                rrb.Tabs(*metric_tabs),
+                row_shares=[2, 7, 5],
+            ),
             column_shares=[3, 2],
         ),
         collapse_panels=True,
@@ -882,6 +896,7 @@ def write_recording(
             rr.TextDocument(summary_markdown(scenario, runs, metrics), media_type="text/markdown"),
             static=True,
         )
+        rec.log("/colours", rr.TextDocument(colour_key(runs), media_type="text/markdown"), static=True)
         _log_world(rec, scenario, stats, runs, times)
         _log_task_series(rec, scenario, stats, runs, times)
         _log_stage_metrics(rec, scenario, stats, runs, times)

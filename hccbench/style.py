@@ -31,6 +31,16 @@ COLOURS: dict[str, RGB] = {
     "hcc-iter": (86, 180, 233),  # sky blue
     "cs-weighted": (140, 109, 49),  # brown (Okabe-Ito's yellow is unreadable on white)
 }
+NAMES: dict[RGB, str] = {
+    REFERENCE: "grey",
+    COLOURS["osc"]: "blue",
+    COLOURS["hqp"]: "orange",
+    COLOURS["hcc"]: "green",
+    COLOURS["hcc-sf"]: "pink",
+    COLOURS["hcc-fast"]: "red-orange",
+    COLOURS["hcc-iter"]: "sky blue",
+    COLOURS["cs-weighted"]: "brown",
+}
 EXTRA: tuple[RGB, ...] = ((153, 153, 51), (136, 34, 85), (68, 170, 153), (17, 119, 51), (51, 34, 136), (170, 68, 153))
 MARKERS: tuple[str, ...] = ("o", "s", "^", "D", "v", "P", "X")  # matplotlib markers of the variants
 LINESTYLES: tuple[str, ...] = ("-", "--", ":", "-.")
@@ -60,6 +70,11 @@ def hex_colour(label: str) -> str:
     """:func:`rgb` as ``#rrggbb`` (matplotlib, HTML)."""
     r, g, b = rgb(label)
     return f"#{r:02x}{g:02x}{b:02x}"
+
+
+def colour_name(label: str) -> str:
+    """A word for the colour of a label (recordings name their colours in text), ``""`` for plugin colours."""
+    return NAMES.get(rgb(label), "")
 
 
 def variant_index(label: str, labels: Sequence[str]) -> int:

@@ -8,7 +8,6 @@ file, and the Panda recording must carry its meshes (Asset3D blobs with media ty
 from __future__ import annotations
 
 import argparse
-import importlib.util
 import os
 import sqlite3
 import subprocess
@@ -19,6 +18,8 @@ import numpy as np
 import pytest
 from scipy import stats
 
+from hccbench import registry, style
+from hccbench.conic import make_solver
 from hccbench.controller import TaskPrediction
 from hccbench.controllers.osc import OSC
 from hccbench.errors import UsageError
@@ -28,6 +29,7 @@ from hccbench.recording import (
     confidence_radius,
     ellipse_outlines,
     ellipsoid_axes,
+    eye_pose,
     find_recordings,
     mean_distance,
     slug,
@@ -88,19 +90,10 @@ def _noisy_and_free(sc: Scenario, seed: int, samples: int) -> dict[str, Controll
     }
 
 
-def _hcc_run(sc: Scenario, seed: int, samples: int) -> ControllerRun | None:
-    """The real HCC controller with Clarabel, when hccbench.controllers.hcc exists and solves."""
-    if importlib.util.find_spec("hccbench.controllers.hcc") is None:
-        return None
-    try:
-        from hccbench import registry
-        from hccbench.conic import make_solver
-
-        pol = registry.load("controllers", "hcc")().prepare(sc, make_solver("clarabel"))
-    except Exception:  # noqa: BLE001 - a work-in-progress controller must not break these tests
-        return None
-    if pol.status != "ok" or pol.policy is None:
-        return None
+def _hcc_run(sc: Scenario, seed: int, samples: int) -> ControllerRun:
+    """The real HCC controller with Clarabel (a failure to prepare fails the tests that draw it)."""
+    pol = registry.load("controllers", "hcc")().prepare(sc, make_solver("clarabel"))
+    assert pol.status == "ok" and pol.policy is not None, pol.message
     bank = sc.bank(seed, samples)
     ro = rollout(sc.plant, pol.policy, sc.initial_states(bank), bank, sc.N, sc.torque_limit)
     return ControllerRun(
@@ -161,8 +154,7 @@ def dipc(tmp_path_factory: pytest.TempPathFactory) -> dict:
     runs = _noisy_and_free(sc, seed=7, samples=16)
     runs["osc+pred"] = _with_prediction(runs["osc"], "osc+pred", 1.5)
     hcc = _hcc_run(sc, seed=7, samples=16)
-    if hcc is not None:
-        runs[hcc.label] = hcc
+    runs[hcc.label] = hcc
     runs["broken"] = ControllerRun("broken", "hcc", "scs", "infeasible", message="SDP infeasible at stage 3")
     ro = runs["osc"].rollouts
     gone = Rollouts(ro.X, ro.U, np.ones_like(ro.diverged), ro.clipped)
@@ -291,12 +283,11 @@ def test_dipc_entity_tree(dipc: dict) -> None:
     assert "| gone |" in text[0] and "every run diverged: nothing drawn" in text[0]
     assert "| broken |" in text[0] and "infeasible" in text[0] and "SDP infeasible at stage 3" in text[0]
     assert "ee.l2_goal" in text[0] and "0.25" in text[0] and ".ci" not in text[0] and "ee.chance " not in text[0]
-    hcc = dipc["runs"].get("hcc[clarabel]")
-    if hcc is not None:  # the real HCC controller, when it is available: its prediction is drawn
-        assert {"/world/controllers/hcc_clarabel/tube_pred", "/tasks/ee/x/hcc_clarabel/pred_mean"} <= paths
-        np.testing.assert_allclose(
-            _scalars(dipc["chunks"], "/tasks/ee/x/hcc_clarabel/pred_mean"), hcc.predictions["ee"].mean[:, 0]
-        )
+    hcc = dipc["runs"]["hcc[clarabel]"]  # the real HCC controller: its prediction is drawn
+    assert {"/world/controllers/hcc_clarabel/tube_pred", "/tasks/ee/x/hcc_clarabel/pred_mean"} <= paths
+    np.testing.assert_allclose(
+        _scalars(dipc["chunks"], "/tasks/ee/x/hcc_clarabel/pred_mean"), hcc.predictions["ee"].mean[:, 0]
+    )
     rd = RerunReader(dipc["path"])
     (entry,) = rd.recordings()
     assert entry.application_id == "hccbench" and entry.recording_id.startswith("dipc_paper_s7-")
@@ -314,6 +305,59 @@ def test_dipc_time_axes(dipc: dict) -> None:
             np.testing.assert_allclose(t[np.argsort(steps)], np.arange(sc.N + 1) * sc.stack.dt, atol=1e-9)
             return
     pytest.fail("no temporal chunk for /tasks/ee/x/osc/mean")
+
+
+def test_dipc_colours_are_the_reports(dipc: dict) -> None:
+    chunks = dipc["chunks"]
+    for lab, sl in (("osc", "osc"), ("hcc[clarabel]", "hcc_clarabel")):
+        _, colours = _column(chunks, f"/tasks/ee/x/{sl}/mean", "SeriesLines:colors", static=True)
+        r, g, b = style.rgb(lab)
+        assert colours[0][0] >> 8 == (r << 16 | g << 8 | b), lab
+    _, text = _column(chunks, "/colours", "TextDocument:text")
+    assert "**osc** blue" in text[0][0] and "**hcc[clarabel]** green" in text[0][0]
+
+
+def _blueprint(path: str) -> dict[str, dict]:
+    rd = RerunReader(path)
+    (bp,) = rd.blueprints()
+    out: dict[str, dict] = {}
+    for c in rd.stream(store=bp).to_chunks():
+        b = c.to_record_batch()
+        names = [n for n in b.schema.names if n.startswith(("PlotLegend:", "EyeControls3D:"))]
+        out.setdefault(c.entity_path, {}).update({n: b.column(n).to_pylist()[-1] for n in names})
+    return out
+
+
+def test_dipc_legends_hidden_and_camera_along_plus_y(dipc: dict) -> None:
+    bp = _blueprint(dipc["path"])
+    legends = [v["PlotLegend:visible"] for p, v in bp.items() if p.endswith("/PlotLegend")]
+    n_series_views = 2 * len(dipc["sc"].stack.tasks) + sum(t.dim for t in dipc["sc"].stack.tasks)
+    assert legends == [[False]] * n_series_views  # no legend covers a series
+    (eye,) = [v for p, v in bp.items() if p.endswith("/EyeControls3D")]
+    pos, target = np.array(eye["EyeControls3D:position"][0]), np.array(eye["EyeControls3D:look_target"][0])
+    view = target - pos
+    assert view[1] > 0 and np.allclose(view[[0, 2]], 0.0, atol=1e-5)  # straight along +y, as documented
+    # the reference motion fills the view: its x-z box spans 1/FILL of the frustum at the box's front face
+    sc = dipc["sc"]
+    n = sc.robot.n
+    pts = np.vstack([np.array(d.translation) for q in sc.X_ref[:, :n] for d in _joint_positions(sc, q)])
+    w, h = np.ptp(pts[:, 0]), np.ptp(pts[:, 2])
+    half_h = (view[1] - 0.5 * np.ptp(pts[:, 1])) * np.tan(np.deg2rad(45.0) / 2)  # vertical half-size there
+    fill = max(h / (2 * half_h), w / (2 * half_h * 1.6))
+    assert 0.6 < fill <= 1.0
+
+
+def _joint_positions(sc: Scenario, q: np.ndarray) -> list:
+    import pinocchio as pin
+
+    data = sc.robot.model.createData()
+    pin.forwardKinematics(sc.robot.model, data, q)
+    return list(data.oMi)
+
+
+def test_panda_camera_frames_the_arm(panda: dict) -> None:
+    pos, target = (np.array(v) for v in eye_pose(panda["sc"]))
+    assert 0.5 < np.linalg.norm(pos - target) < 5.0  # metres: an arm of about 1 m, not a speck
 
 
 def test_dipc_series_equal_the_monte_carlo_moments(dipc: dict) -> None:
@@ -453,9 +497,10 @@ def test_panda_meshes_are_inside_the_recording(panda: dict) -> None:
     assert not any("/collision_geometries/" in p for p in visual)
     assert os.path.getsize(panda["path"]) > 3_000_000
     assert panda["env"][0] == panda["env"][1]  # ROS_PACKAGE_PATH is restored after the import
-    # the ghost is tinted in the controller's colour (osc is the second run: palette entry 1)
+    # the ghost is tinted in the controller's colour, the one of the report's plots
     _, albedo = _column(chunks, next(iter(ghost)), "Asset3D:albedo_factor")
-    assert albedo and albedo[0][0] >> 8 == (255 << 16 | 127 << 8 | 14)
+    r, g, b = style.rgb("osc")
+    assert albedo and albedo[0][0] >> 8 == (r << 16 | g << 8 | b)
 
 
 def test_panda_ellipsoid_tube_and_sample_paths(panda: dict) -> None:
