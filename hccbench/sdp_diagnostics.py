@@ -131,3 +131,9 @@ def flatten_diagnostics(info: Mapping[str, Any] | None, order: Sequence[str] = (
             if k != "task" and v is not None and v != "":
                 out[f"{FLAT_PREFIX}.{lev.task}.{k}"] = v
     return out
+
+
+def cell_diagnostics(cell: Mapping[str, Any]) -> dict[str, Any]:
+    """:func:`flatten_diagnostics` of a stored cell row (``Store.cells()``), levels in the stack's priority order."""
+    tasks = ((cell.get("config") or {}).get("stack") or {}).get("tasks") or []
+    return flatten_diagnostics(cell.get("info"), [t.get("name", "") for t in tasks if isinstance(t, Mapping)])

@@ -21,7 +21,7 @@ from hccbench.backend_stats import performance_profile, shifted_geometric_mean
 from hccbench.cellgroups import groups
 from hccbench.document import Block, from_template, render_html, render_markdown
 from hccbench.report import HEADLINE_HEADER, build_report, headline, write_report
-from hccbench.sdp_diagnostics import flatten_diagnostics, level_diagnostics
+from hccbench.sdp_diagnostics import cell_diagnostics, flatten_diagnostics, level_diagnostics
 from hccbench.store import Store
 
 LEVEL = 0.95
@@ -226,6 +226,14 @@ def test_level_diagnostics_adapter_schemas():
     flat = flatten_diagnostics(fast_info)
     assert flat["sdp.ee.dual_gap"] == 7e-8 and flat["sdp.ee.status"] == "optimal" and "sdp.ee.objective" not in flat
     assert level_diagnostics({"qp_failures": 0}) == [] and level_diagnostics(None) == []
+
+
+def test_cell_diagnostics_for_export(sweep):
+    hcc = next(c for c in _cells(sweep) if c["label"] == "hcc[clarabel]")
+    flat = cell_diagnostics(hcc)
+    assert list(flat)[0].startswith("sdp.ee.")  # priority order, not the store's sorted keys
+    assert flat["sdp.cart.iterations"] == hcc["info"]["tasks"]["cart"]["iterations"]
+    assert all(isinstance(v, str | int | float | bool) for v in flat.values())
 
 
 # ------------------------------------------------------------------------------------------- files
