@@ -32,7 +32,7 @@ CSS = (
     "h3{font-size:1.05em}table{border-collapse:collapse;margin:.4em 0}"
     "td,th{border:1px solid #ccc;padding:2px 6px;text-align:right;vertical-align:top}"
     "td:first-child,th:first-child{text-align:left}th{background:#f3f3f3}img{max-width:100%}"
-    "table#headline td{white-space:nowrap}table#headline td:nth-child(2){text-align:left}"
+    "table#headline{font-size:.88em}table#headline td:nth-child(2){text-align:left;white-space:nowrap}"
     "p.note{color:#555;font-size:.92em}"
     "code{font-size:.92em}"
 )
@@ -149,6 +149,16 @@ def inline_html(text: str) -> str:
     return re.sub(r"\[([^\]]+)\]\(([^)\s]+)\)", lambda m: f'<a href="{html.escape(m.group(2))}">{m.group(1)}</a>', t)
 
 
+def keep_intervals(cell_html: str) -> str:
+    """Non-breaking spaces inside ``value [lo, hi] unit`` so a table cell wraps between words, not numbers."""
+
+    def glue(m: re.Match[str]) -> str:
+        return m.group(0).replace(" ", "&nbsp;")
+
+    out = re.sub(r"\S+ \[[^\]]*\](?: (?:%|[A-Za-zμ]{1,4}²?)(?![\w²]))?", glue, cell_html)
+    return re.sub(r"(?:&lt;|&gt;|≤|≥) \S+ [\d.]+", glue, out)  # "≥ η 0.990" (escaped "<" is "&lt;")
+
+
 def data_uri(path: Path) -> str:
     """``data:<mime>;base64,...`` of a file (images embedded in the HTML report)."""
     mime = mimetypes.guess_type(path.name)[0] or "application/octet-stream"
@@ -181,7 +191,7 @@ def render_html(blocks: Sequence[Block], title: str, base_dir: Path | None = Non
             out.append(f"<table{ident}><thead><tr>" + "".join(f"<th>{inline_html(h)}</th>" for h in bl.a))
             out.append("</tr></thead><tbody>")
             for r in bl.b:
-                out.append("<tr>" + "".join(f"<td>{inline_html(x)}</td>" for x in r) + "</tr>")
+                out.append("<tr>" + "".join(f"<td>{keep_intervals(inline_html(x))}</td>" for x in r) + "</tr>")
             out.append("</tbody></table>")
         elif bl.kind == "img":
             p = (base_dir / bl.a) if base_dir is not None else None

@@ -608,33 +608,41 @@ def _ratio_of_positions(
     rng: np.random.Generator,
     n_boot: int,
     level: float,
+    trace_key: str | None = None,
 ) -> None:
-    """``100 · var(pa) / var(pb)`` per axis with a paired (same rows) or independent percentile bootstrap."""
+    """``100 · var(pa) / var(pb)`` per axis with a paired (same rows) or independent percentile bootstrap.
+
+    With ``trace_key``, also ``100 · tr Σ̂(pa) / tr Σ̂(pb)`` from the same resamples (the per-axis numbers do not
+    depend on it).
+    """
+    na, nb = pa.shape[0], pb.shape[0]
+    va = vb = None  # resampled variances (B, n_i)
     if paired:
-        n = pa.shape[0]
-        point = variance_ratio_percent(unbiased_variance(pa), unbiased_variance(pb)) if n >= 2 else None
-        ci = bootstrap_interval(
-            lambda idx: variance_ratio_percent(pa[idx].var(axis=1, ddof=1), pb[idx].var(axis=1, ddof=1)),
-            n,
-            n_boot,
-            rng,
-            level,
-        )
+        point = variance_ratio_percent(unbiased_variance(pa), unbiased_variance(pb)) if na >= 2 else None
+        ci = None
+        if na >= 2 and n_boot >= 1:  # bootstrap_interval, with the replicates kept for the trace
+            idx = rng.integers(0, na, size=(n_boot, na))
+            va, vb = pa[idx].var(axis=1, ddof=1), pb[idx].var(axis=1, ddof=1)
+            ci = percentile_interval(np.asarray(variance_ratio_percent(va, vb), dtype=float), level)
         method = CI_BOOT_PAIRED
     else:
-        na, nb = pa.shape[0], pb.shape[0]
         point = variance_ratio_percent(unbiased_variance(pa), unbiased_variance(pb)) if min(na, nb) >= 2 else None
         ci = None
         if min(na, nb) >= 2:
             ia = rng.integers(0, na, size=(n_boot, na))
             ib = rng.integers(0, nb, size=(n_boot, nb))
-            reps = variance_ratio_percent(pa[ia].var(axis=1, ddof=1), pb[ib].var(axis=1, ddof=1))
+            va, vb = pa[ia].var(axis=1, ddof=1), pb[ib].var(axis=1, ddof=1)
+            reps = variance_ratio_percent(va, vb)
             ci = np.quantile(reps, [(1 - level) / 2, (1 + level) / 2], axis=0).T
         method = CI_BOOT_INDEPENDENT
     for a, k in enumerate(keys):
         pa_ = None if point is None else _f(point[a])
         cia = None if ci is None else _pair(np.atleast_2d(ci)[a])
         out.put(k, pa_, cia, method)
+    if trace_key is not None:
+        tr = _f(100.0 * unbiased_variance(pa).sum() / unbiased_variance(pb).sum()) if point is not None else None
+        reps_tr = None if va is None or vb is None else 100.0 * va.sum(axis=-1) / vb.sum(axis=-1)
+        out.put(trace_key, tr, _boot(reps_tr, level), method)
 
 
 def compute_metrics(
@@ -714,40 +722,20 @@ def _pooled_chance(cells: Sequence[PoolCell], t: str) -> tuple[np.ndarray | None
     return np.sum([np.asarray(v, dtype=float) * k for v, k in lists], axis=0) / n, n
 
 
-def _trace_ratio(
+def _promise_max(
     out: _Out,
-    key: str,
-    pa: np.ndarray,
-    pb: np.ndarray,
-    paired: bool,
+    tasks: Sequence[PoolTask],
+    pos: list[np.ndarray],
+    Cbs: list[np.ndarray | None] | None,
     rng: np.random.Generator,
     n_boot: int,
     level: float,
 ) -> None:
-    """``100 · tr Σ̂(pa) / tr Σ̂(pb)`` (%) with a paired or independent percentile bootstrap interval."""
-
-    def tr(x: np.ndarray, axis: int) -> np.ndarray:
-        return x.var(axis=axis, ddof=1).sum(axis=-1)
-
-    na, nb = pa.shape[0], pb.shape[0]
-    if min(na, nb) < 2:
-        out.put(key, None, None, CI_BOOT_PAIRED if paired else CI_BOOT_INDEPENDENT)
-        return
-    point = _f(100.0 * tr(pa, 0) / tr(pb, 0))
-    if paired:
-        ci = bootstrap_interval(lambda idx: 100.0 * tr(pa[idx], 1) / tr(pb[idx], 1), na, n_boot, rng, level)
-    else:
-        ia, ib = rng.integers(0, na, size=(n_boot, na)), rng.integers(0, nb, size=(n_boot, nb))
-        ci = percentile_interval(100.0 * tr(pa[ia], 1) / tr(pb[ib], 1), level)
-    out.put(key, point, _pair(ci), CI_BOOT_PAIRED if paired else CI_BOOT_INDEPENDENT)
-
-
-def _promise_max(
-    out: _Out, tasks: Sequence[PoolTask], pos: list[np.ndarray], rng: np.random.Generator, n_boot: int, level: float
-) -> None:
     """``promise_max = max_i λ_max(Σ̂_{i,N}, Σ^d_i)`` (every task's bound kept ⇔ ≤ 1), bootstrap over runs.
 
-    One set of resampled runs for all tasks (a run's tasks are one sample), so the interval is the max's own.
+    One set of resampled runs for all tasks (a run's tasks are one sample), so the interval is the max's own:
+    ``Cbs`` are the tasks' resampled covariances when they share their resampled runs, else they are drawn
+    here from ``rng``.
     """
     n = pos[0].shape[0] if pos else 0
     if n < 2 or any(p.shape[0] != n for p in pos):
@@ -755,8 +743,10 @@ def _promise_max(
         out.put("promise_max_task", None)
         return
     lam = [float(largest_generalized_eig(unbiased_covariance(p), t.sigma_d)) for p, t in zip(pos, tasks)]
-    idx = rng.integers(0, n, size=(n_boot, n))
-    reps = np.max([largest_generalized_eig(_moments_boot(p, idx)[1], t.sigma_d) for p, t in zip(pos, tasks)], axis=0)
+    if Cbs is None or any(C is None for C in Cbs):
+        idx = rng.integers(0, n, size=(n_boot, n))
+        Cbs = [_moments_boot(p, idx)[1] for p in pos]
+    reps = np.max([largest_generalized_eig(C, t.sigma_d) for C, t in zip(Cbs, tasks)], axis=0)
     j = int(np.argmax(lam))
     out.put("promise_max", _f(lam[j]), _boot(reps, level), CI_BOOT)
     out.put("promise_max_task", tasks[j].name)
@@ -776,9 +766,10 @@ def pooled_metrics(
     runs of all seeds are one sample of the closed-loop distribution: terminal statistics are recomputed on
     the concatenated terminal positions with the same rules and interval methods as :func:`run_metrics`, counts
     are summed, and per-stage chance satisfactions are averaged with the runs as weights. Bootstrap resamples
-    the pooled runs (seeded by the cells' ``boot_seed`` and the label; with one seed exactly the indices of
-    :func:`run_metrics`, so one seed reproduces the stored metrics). A variance ratio is paired when no seed of
-    either controller lost a run to divergence (then row ``s`` of both is the same noise), else independent.
+    the pooled runs, one resampling shared by every task (seeded by the cells' ``boot_seed`` and the label;
+    with one seed exactly the indices of :func:`run_metrics`, so one seed reproduces the stored metrics). A
+    variance ratio is paired when no seed of either controller lost a run to divergence (then row ``s`` of both
+    is the same noise), else independent; the trace ratio uses the variance ratios' resamples.
 
     Extra keys: ``seeds``; ``<t>.var_ratio_trace`` = ``100 · tr Σ̂_{i,N} / tr Σ̂_{i,N}(reference)`` (%);
     ``promise_max`` = the largest ``<t>.promise`` over tasks with its own interval and ``promise_max_task``.
@@ -818,19 +809,23 @@ def pooled_metrics(
     ref_ok = reference is not None and len(reference) == len(cells)
     paired = ref_ok and all(int(c.metrics.get("diverged") or 0) == 0 for c in [*cells, *(reference or [])])
     pos = [_stack_rows(cells, t.name, len(t.axes)) for t in tasks]
+    n = pos[0].shape[0] if pos else 0
+    # one seed: the per-task resampling of run_metrics; pooled: one resampling of the runs for every task
+    shared = None if one or n < 2 else stream(label, "runs").integers(0, n, size=(n_boot, n))
+    Cbs: list[np.ndarray | None] = []
     errors: list[np.ndarray] | None = [] if targets is not None else None
     for i, task in enumerate(tasks):
         t, p = task.name, pos[i]
         n = p.shape[0]
-        idx = stream(label, t).integers(0, n, size=(n_boot, n)) if n >= 2 else None
+        idx = (stream(label, t).integers(0, n, size=(n_boot, n)) if one else shared) if n >= 2 else None
         mb, Cb = _moments_boot(p, idx)
+        Cbs.append(Cb)
         _position_metrics(out, t, list(task.axes), p, task.goal, None if targets is None else targets[i], mb, level)
         if ref_ok:
             pr = _stack_rows(reference or [], t, len(task.axes))
             keys = [f"{t}.var_ratio_{ax}" for ax in task.axes]
             rng = stream(label, reference_label, t, "ratio")
-            _ratio_of_positions(out, keys, p, pr, paired, rng, n_boot, level)
-            _trace_ratio(out, f"{t}.var_ratio_trace", p, pr, paired, stream(label, t, "trace"), n_boot, level)
+            _ratio_of_positions(out, keys, p, pr, paired, rng, n_boot, level, f"{t}.var_ratio_trace")
         if targets is not None and errors is not None:
             e = normalised_errors(p, targets[i], task.sigma_d) if n else np.zeros(0)
             errors.append(e)
@@ -849,7 +844,7 @@ def pooled_metrics(
             pc = np.asarray(pc, dtype=float)[:ni, :ni]
             _promise_pred(out, t, p, 0.5 * (pc + pc.T), Cb, level)
     _hierarchy_metrics(out, [t.name for t in tasks], errors, level)
-    _promise_max(out, tasks, pos, stream(label, "promise_max"), n_boot, level)
+    _promise_max(out, tasks, pos, None if one else Cbs, stream(label, "promise_max"), n_boot, level)
     out.put("ci_level", level)
     out.put("n_boot", n_boot)
     out.put("boot_seed", seed)

@@ -51,7 +51,8 @@ HEADLINE_HEADER = [
     "prepare (s)",
 ]
 VERDICT = string.Template("**${stack}**: ${best}${promises}.")
-BEST = string.Template("${who} has the lowest level-1 variance, ${ratio} of OSC's")
+BEST = string.Template("${who} has the lowest level-1 variance, ${ratio} of OSC's${unclear}")
+UNCLEAR = " (its interval reaches 100 %: not clearly below OSC)"
 NOBODY = string.Template("no controller has a lower level-1 variance than OSC (closest: ${who}, ${ratio})")
 PROMISE = string.Template("${who}'s promise ${word} (λ_max ${value})")
 # Row order inside a task group of the full table (regular expressions on the key after "<task>.").
@@ -195,7 +196,7 @@ def _headline_cells(r: HeadlineRow, g: Group, short: str, best: bool) -> list[st
     chance = MISSING
     if r.chance is not None:
         rel = "≥" if r.chance >= (r.chance_eta or 0.0) else "<"
-        chance = f"{with_ci(r.chance, r.chance_ci)} {rel} {num(r.chance_eta)}"
+        chance = f"{with_ci(r.chance, r.chance_ci)} {rel} η {num(r.chance_eta)}"
         chance += f" ({r.chance_task})" if len(g.tasks) > 1 else ""
     div = fraction(r.diverged, r.samples) if r.diverged is not None and r.samples else MISSING
     return [short, level1, promise, hv, chance, div, num(r.prepare)]
@@ -229,7 +230,12 @@ def _verdict(g: Group, rows: list[HeadlineRow], best: HeadlineRow | None, shorts
     if best is None:
         lead = "no level-1 variance to compare"
     else:
-        fields = {"who": shorts[best.label], "ratio": with_ci(best.level1_ratio, best.level1_ci, "%")}
+        hi = (best.level1_ci or [None, None])[1]
+        fields = {
+            "who": shorts[best.label],
+            "ratio": with_ci(best.level1_ratio, best.level1_ci, "%"),
+            "unclear": UNCLEAR if hi is not None and hi >= 100.0 else "",
+        }
         lead = (BEST if (best.level1_ratio or 0.0) < 100.0 else NOBODY).substitute(fields)
     promised = [r for r in rows if r.promises and r.promise is not None]
     promises = "".join(

@@ -103,7 +103,7 @@ def terminal_scatter(
         ax.plot(task.goal[0], task.goal[1], "k*", ms=12, label="goal")
         if target is not None:
             e = confidence_ellipse(target[:2], task.sigma_d[:2, :2], task.eta)
-            ax.plot(e[0], e[1], "k-", lw=1, label=rf"$\Sigma^d$ at $\eta$ = {task.eta:g} around $\mu^d$")
+            ax.plot(e[0], e[1], "k-", lw=1, label=f"Σᵈ at η = {task.eta:g} around μᵈ")
         ax.set_xlabel(axis_label(task.name, task.axes[0], units[0]))
         ax.set_ylabel(axis_label(task.name, task.axes[1], units[1]))
     else:
@@ -115,7 +115,7 @@ def terminal_scatter(
                 target[0] + half,
                 color="0.85",
                 zorder=0,
-                label=rf"$\Sigma^d$ at $\eta$ = {task.eta:g} around $\mu^d$",
+                label=f"Σᵈ at η = {task.eta:g} around μᵈ",
             )
         ax.set_yticks(range(len(labels)), [short[lab] for lab in labels])
         ax.set_xlabel(axis_label(task.name, task.axes[0], units[0]))
@@ -159,7 +159,7 @@ def variance_panels(g: Group, labels: list[str], title: str, path: Path, directo
             )
             shown += [*v, *lo, *hi]
         bounds = np.diag(t.sigma_d)
-        ax.scatter(x + 0.4 - w / 2, bounds, marker="_", s=700, color="k", label=r"$\Sigma^d$ bound", zorder=3)
+        ax.scatter(x + 0.4 - w / 2, bounds, marker="_", s=700, color="k", label="Σᵈ bound", zorder=3)
         ax.set_xticks(x + 0.4 - w / 2, [axis_label(t.name, a, "") for a in t.axes])
         _log_axis(ax, [*shown, *bounds])
         unit = squared(g.units.get(t.name, ""))
