@@ -30,6 +30,7 @@ from hccbench.metrics import PoolTask
 from hccbench.store import Store
 
 DPI = 110
+MAX_POINTS = 600  # scatter points drawn per controller (a fixed random subset beyond that)
 NOTE_FONTSIZE = 7
 
 
@@ -87,23 +88,34 @@ def terminal_scatter(
     two = len(task.axes) >= 2
     fig = Figure(figsize=(8.0, 4.8) if two else (8.0, 1.6 + 0.45 * len(labels)))
     ax = fig.subplots()
-    for j, lab in enumerate(labels):
+    rng = np.random.default_rng(0)  # which points are drawn when there are more than MAX_POINTS
+    # widest spread first, so that the tighter controllers stay visible on top
+    order = sorted(labels, key=lambda lab: -float(np.trace(np.atleast_2d(np.cov(samples[lab][:, :2].T))))
+                   if samples[lab].shape[0] > 1 else 0.0)  # fmt: skip
+    for z, lab in enumerate(order):
         a = samples[lab]
+        j = labels.index(lab)
         single = a.shape[0] == 1
+        shown = a if a.shape[0] <= MAX_POINTS else a[rng.choice(a.shape[0], MAX_POINTS, replace=False)]
+        count = f"{a.shape[0]}" if shown.shape[0] == a.shape[0] else f"{MAX_POINTS} of {a.shape[0]}"
         kw = {
             "color": style.hex_colour(lab),
-            "label": f"{short[lab]} ({a.shape[0]})",
-            "zorder": 4 if single else 2,
-            "s": 70 if single else 10,
+            "label": f"{short[lab]} ({count})",
+            "zorder": 10 if single else 2 + z,
+            "s": 70 if single else 9,
             "alpha": 1.0 if single else 0.45,
             "marker": "x" if single else style.marker(lab, labels),
+            "linewidths": 1.5 if single else 0,
         }
-        ax.scatter(a[:, 0], a[:, 1] if two else np.full(a.shape[0], j), **kw)
+        ax.scatter(shown[:, 0], shown[:, 1] if two else np.full(shown.shape[0], j), **kw)
+        if two and a.shape[0] > 2:  # the Monte-Carlo η region of the controller, in its colour
+            e = confidence_ellipse(a[:, :2].mean(axis=0), np.cov(a[:, :2].T), task.eta)
+            ax.plot(e[0], e[1], color=style.hex_colour(lab), lw=1.6, zorder=20 + z)
     if two:
         ax.plot(task.goal[0], task.goal[1], "k*", ms=12, label="goal")
         if target is not None:
             e = confidence_ellipse(target[:2], task.sigma_d[:2, :2], task.eta)
-            ax.plot(e[0], e[1], "k-", lw=1, label=f"Σᵈ at η = {task.eta:g} around μᵈ")
+            ax.plot(e[0], e[1], "k--", lw=1.2, zorder=40, label=f"Σᵈ at η = {task.eta:g} around μᵈ")
         ax.set_xlabel(axis_label(task.name, task.axes[0], units[0]))
         ax.set_ylabel(axis_label(task.name, task.axes[1], units[1]))
     else:
@@ -120,7 +132,10 @@ def terminal_scatter(
         ax.set_yticks(range(len(labels)), [short[lab] for lab in labels])
         ax.set_xlabel(axis_label(task.name, task.axes[0], units[0]))
     ax.set_title(title, fontsize=10)
-    _legend(ax)
+    handles, names = ax.get_legend_handles_labels()
+    rank = {f"{short[lab]} (": i for i, lab in enumerate(labels)}
+    pairs = sorted(zip(handles, names), key=lambda hn: next((i for k, i in rank.items() if hn[1].startswith(k)), 99))
+    ax.legend(*zip(*pairs), fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0), frameon=False)
     return _save(fig, path, directory, style.legend_note(labels))
 
 
