@@ -109,3 +109,13 @@ def test_short_labels_are_distinct_and_explained():
     note = style.legend_note(labels)
     assert "hcc-fast = hcc-fast[clarabel]{hierarchy=state}" in note and "osc =" not in note
     assert style.marker("hcc[scs]", labels) != style.marker("hcc[clarabel]", labels)
+
+
+def test_html_cells_wrap_between_words_not_inside_intervals():
+    from hccbench.document import keep_intervals
+
+    assert keep_intervals("<b>8.08 [7.48, 8.72] %</b>") == "<b>8.08&nbsp;[7.48,&nbsp;8.72]&nbsp;%</b>"
+    assert keep_intervals("kept: 0.97 [0.9, 1.0] &lt; η 0.990 (ee)") == (
+        "kept: 0.97&nbsp;[0.9,&nbsp;1.0] &lt;&nbsp;η&nbsp;0.990 (ee)"
+    )
+    assert keep_intervals("plain words stay") == "plain words stay"
