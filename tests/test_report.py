@@ -357,3 +357,17 @@ def test_performance_profile_by_hand():
     j = int(np.searchsorted(taus, 2.0))
     assert rho["b"][j] == 1.0 and rho["a"][-1] == pytest.approx(2 / 3)
     assert np.all(np.diff(rho["a"]) >= 0) and np.all(np.diff(rho["b"]) >= 0)
+
+
+def test_environment_is_the_provenance_block_without_host_names():
+    import getpass
+    import json
+    import platform
+
+    from hccbench.report import environment
+
+    env = environment(["clarabel"])
+    assert {"git", "versions", "machine", "date", "solvers"} <= set(env)
+    assert env["solvers"]["clarabel"] and env["cores"] == env["machine"]["logical_cores"]
+    text = json.dumps(env)
+    assert platform.node() not in text and f"{getpass.getuser()}@" not in text
