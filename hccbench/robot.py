@@ -5,7 +5,12 @@ the quantities every controller and the simulator need: ``M(q)``, ``b(q, v)``, `
 dynamics, torque and joint limits, a default configuration, and named task maps ``g_i(q)`` with their
 Jacobian ``J_i(q)``, drift ``J̇_i(q, v) v`` and the derivative ``∂(J_i v)/∂q`` used in (S-3).
 
-Units: joint positions rad (revolute) or m (prismatic), torques N·m or N, task positions m.
+Task map kinds: a frame's position, joint coordinates, the centre of mass, and a frame's orientation as the
+rotation vector ``θ(q) = log3(R_refᵀ R(q))`` relative to a reference orientation ``R_ref`` (see
+:func:`orientation_quantities`).
+
+Units: joint positions rad (revolute) or m (prismatic), torques N·m or N, task positions m (orientation:
+rad).
 """
 
 from __future__ import annotations
@@ -21,6 +26,8 @@ from hccbench.errors import UsageError
 
 _AXES = {"x": 0, "y": 1, "z": 2}
 _LWA = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
+_LOCAL = pin.ReferenceFrame.LOCAL
+MAP_KINDS = ("frame", "joint", "com", "orientation")
 
 
 @dataclass(frozen=True)
@@ -28,17 +35,20 @@ class TaskMapSpec:
     """Declarative description of a task map ``g: q -> R^{n_i}``.
 
     Attributes:
-        kind: ``"frame"`` (position of a frame), ``"joint"`` (joint coordinates) or ``"com"`` (centre of
-            mass position).
-        target: Frame name or alias for ``"frame"``; ignored otherwise.
-        axes: Selected Cartesian axes (0=x, 1=y, 2=z) for ``"frame"``/``"com"``.
+        kind: ``"frame"`` (position of a frame), ``"joint"`` (joint coordinates), ``"com"`` (centre of
+            mass position) or ``"orientation"`` (a frame's rotation vector ``log3(R_refᵀ R(q))``, rad).
+        target: Frame name or alias for ``"frame"``/``"orientation"``; ignored otherwise.
+        axes: Selected Cartesian axes (0=x, 1=y, 2=z) for ``"frame"``/``"com"``, or selected components of
+            the rotation vector (in the reference frame's axes) for ``"orientation"``.
         joints: Selected joint (velocity) indices for ``"joint"``.
+        reference: ``R_ref`` of ``"orientation"`` as 9 numbers, row-major (empty: identity, the world axes).
     """
 
-    kind: Literal["frame", "joint", "com"]
+    kind: Literal["frame", "joint", "com", "orientation"]
     target: str = ""
     axes: tuple[int, ...] = (0, 1, 2)
     joints: tuple[int, ...] = ()
+    reference: tuple[float, ...] = ()
 
     @property
     def dim(self) -> int:
@@ -50,7 +60,72 @@ class TaskMapSpec:
         if self.kind == "joint":
             return f"joint{list(self.joints)}"
         ax = ",".join("xyz"[a] for a in self.axes)
-        return f"{self.kind}:{self.target}[{ax}]" if self.kind == "frame" else f"com[{ax}]"
+        return f"com[{ax}]" if self.kind == "com" else f"{self.kind}:{self.target}[{ax}]"
+
+    def reference_rotation(self) -> np.ndarray:
+        """``R_ref`` (3 x 3) of an orientation map (identity when not given)."""
+        if not self.reference:
+            return np.eye(3)
+        return np.asarray(self.reference, dtype=float).reshape(3, 3)
+
+
+_SERIES_BELOW = 1e-2  # rad: below this angle β(t) and β'(t)/t of log3's Jacobian come from their Taylor series
+
+
+def log3_beta(t: float) -> tuple[float, float]:
+    """``β(t)`` and ``β'(t)/t`` of ``Jlog3(θ) = I + ½[θ]× + β(t)[θ]×²``, ``t = ‖θ‖`` (rad).
+
+    ``β(t) = 1/t² − cot(t/2)/(2t)``, ``β'(t) = −2/t³ + csc²(t/2)/(4t) + cot(t/2)/(2t²)``; below
+    :data:`_SERIES_BELOW` (where the closed forms cancel) ``β = 1/12 + t²/720 + t⁴/30240 + t⁶/1209600`` and
+    ``β'/t = 1/360 + t²/7560 + t⁴/201600``, whose next terms are below 1e-16 there.
+    """
+    if t < _SERIES_BELOW:
+        t2 = t * t
+        return 1 / 12 + t2 / 720 + t2 * t2 / 30240 + t2**3 / 1209600, 1 / 360 + t2 / 7560 + t2 * t2 / 201600
+    cot = 1.0 / np.tan(0.5 * t)
+    beta = 1.0 / t**2 - cot / (2.0 * t)
+    dbeta = -2.0 / t**3 + (1.0 + cot * cot) / (4.0 * t) + cot / (2.0 * t * t)
+    return float(beta), float(dbeta / t)
+
+
+def orientation_quantities(
+    R_ref: np.ndarray, R: np.ndarray, J_local: np.ndarray, omega: np.ndarray, alpha: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Rotation vector of a frame relative to a reference orientation, its Jacobian and drift.
+
+    With ``E = R_refᵀ R(q)`` and ``θ = log3(E)`` (rad), ``Ė = E [ω]×`` for the frame's angular velocity ``ω``
+    in its own (LOCAL) axes, so ``θ̇ = Jlog3(θ) ω`` with Pinocchio's ``Jlog3`` (the inverse right Jacobian
+    ``I + ½[θ]× + β(t)[θ]×²``, :func:`log3_beta`). At zero joint acceleration
+
+        θ̈ = Jlog3 α + ½ θ̇ × ω + β (θ̇ × (θ × ω) + θ × (θ̇ × ω)) + (β'(t)/t)(θᵀθ̇) θ × (θ × ω)
+
+    with ``α`` the LOCAL angular acceleration at ``q̈ = 0`` (the time derivative of ``Jlog3(θ(t))`` written
+    out; Pinocchio's ``Hlog3`` is not used: it is NaN at ``θ = 0``, the start of every orientation task, and
+    loses accuracy below about 1e-3 rad). The map is C¹ away from ``‖θ‖ = π``.
+
+    Args:
+        R_ref: Reference orientation (3, 3).
+        R: Frame orientation in the world (3, 3).
+        J_local: Angular rows of the frame Jacobian in LOCAL axes (3, n), ``ω = J_local q̇``.
+        omega: Angular velocity ω (3,), LOCAL axes, rad/s.
+        alpha: Angular acceleration at zero joint acceleration (3,), LOCAL axes, rad/s².
+
+    Returns:
+        ``(θ (3,), ∂θ/∂q (3, n), θ̈|_{q̈=0} (3,))``.
+    """
+    E = R_ref.T @ R
+    theta = np.asarray(pin.log3(E))
+    Jl = pin.Jlog3(E)
+    beta, dbeta_t = log3_beta(float(np.linalg.norm(theta)))
+    thd = Jl @ omega
+    tw = np.cross(theta, omega)
+    drift = (
+        Jl @ alpha
+        + 0.5 * np.cross(thd, omega)
+        + beta * (np.cross(thd, tw) + np.cross(theta, np.cross(thd, omega)))
+        + dbeta_t * float(theta @ thd) * np.cross(theta, tw)
+    )
+    return theta, Jl @ J_local, drift
 
 
 def parse_axes(axes: str | list[str]) -> tuple[int, ...]:
@@ -194,7 +269,7 @@ class Robot:
             For each spec ``(g(q), J(q), J̇(q, v) v)`` with shapes ``(n_i,), (n_i, n), (n_i,)``.
         """
         model, data = self.model, self.data
-        need_frames = any(s.kind == "frame" for s in specs)
+        need_frames = any(s.kind in ("frame", "orientation") for s in specs)
         if need_frames:
             pin.forwardKinematics(model, data, q, v, np.zeros(self.n))
             pin.computeJointJacobians(model, data, q)
@@ -213,6 +288,16 @@ class Robot:
                 J = pin.getFrameJacobian(model, data, fid, _LWA)[:3][ax].copy()
                 acc = pin.getFrameClassicalAcceleration(model, data, fid, _LWA).linear[ax].copy()
                 out.append((pos, J, acc))
+            elif s.kind == "orientation":
+                fid = self.frame_id(s.target)
+                ax = list(s.axes)
+                J_ang = pin.getFrameJacobian(model, data, fid, _LOCAL)[3:]
+                omega = J_ang @ v
+                alpha = pin.getFrameAcceleration(model, data, fid, _LOCAL).angular
+                theta, J, drift = orientation_quantities(
+                    s.reference_rotation(), data.oMf[fid].rotation, J_ang, omega, alpha
+                )
+                out.append((theta[ax].copy(), J[ax].copy(), drift[ax].copy()))
             elif s.kind == "com":
                 ax = list(s.axes)
                 pin.centerOfMass(model, data, q, v, np.zeros(self.n))
@@ -221,8 +306,14 @@ class Robot:
                 J = pin.jacobianCenterOfMass(model, data, q)[ax].copy()
                 out.append((com, J, acom))
             else:  # pragma: no cover - guarded by the task loader
-                raise UsageError(f"unknown task map kind '{s.kind}' (valid: frame, joint, com)")
+                raise UsageError(f"unknown task map kind '{s.kind}' (valid: {', '.join(MAP_KINDS)})")
         return out
+
+    def frame_rotation(self, q: np.ndarray, name: str) -> np.ndarray:
+        """World orientation ``R`` (3, 3) of a frame (name or alias) at configuration ``q``."""
+        fid = self.frame_id(name)
+        pin.framesForwardKinematics(self.model, self.data, q)
+        return self.data.oMf[fid].rotation.copy()
 
     def task_value(self, q: np.ndarray, spec: TaskMapSpec) -> np.ndarray:
         """``g(q)`` of one task map."""

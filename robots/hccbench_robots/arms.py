@@ -16,7 +16,7 @@ import pinocchio as pin
 from hccbench.robot import Robot
 
 
-def _erd_urdf(name: str) -> tuple[str, str]:
+def erd_urdf(name: str) -> tuple[str, str]:
     """URDF path of an example-robot-data robot and the ``package://`` root that resolves its meshes."""
     import example_robot_data as erd
 
@@ -28,7 +28,7 @@ def _erd_urdf(name: str) -> tuple[str, str]:
     return urdf, share
 
 
-def _build(
+def build_fixed_base(
     name: str,
     erd_name: str,
     description: str,
@@ -36,7 +36,17 @@ def _build(
     q_default: Sequence[float],
     frames: dict[str, str],
 ) -> Robot:
-    urdf, share = _erd_urdf(erd_name)
+    """A fixed-base :class:`Robot` from an example-robot-data URDF (no root joint, no meshes parsed).
+
+    Args:
+        name: Registry name.
+        erd_name: example-robot-data robot name.
+        description: One line.
+        locked: Joints locked at their neutral value (0) with :func:`pinocchio.buildReducedModel`.
+        q_default: Default configuration of the remaining joints (rad / m).
+        frames: Aliases of frame names.
+    """
+    urdf, share = erd_urdf(erd_name)
     full = pin.buildModelFromUrdf(urdf)
     if locked:
         ids = [full.getJointId(j) for j in locked]
@@ -57,7 +67,7 @@ def _build(
 
 def make_panda() -> Robot:
     """Franka Emika Panda, 7 arm joints (fingers locked)."""
-    return _build(
+    return build_fixed_base(
         "panda",
         "panda",
         "Franka Emika Panda, 7-DoF arm (fingers locked), example-robot-data",
@@ -69,7 +79,7 @@ def make_panda() -> Robot:
 
 def make_ur5() -> Robot:
     """Universal Robots UR5, 6 joints."""
-    return _build(
+    return build_fixed_base(
         "ur5",
         "ur5",
         "Universal Robots UR5, 6-DoF arm, example-robot-data",
@@ -81,7 +91,7 @@ def make_ur5() -> Robot:
 
 def make_z1() -> Robot:
     """Unitree Z1, 6 arm joints (gripper locked)."""
-    return _build(
+    return build_fixed_base(
         "z1",
         "z1",
         "Unitree Z1, 6-DoF arm (gripper locked), example-robot-data",
