@@ -8,9 +8,13 @@
 
        μ⁺ = A_cl μ + B u_ff,   Σ⁺ = A_cl Σ A_clᵀ + C W Cᵀ,   A_cl = A + B K,
 
-   with ``A, B`` derived by hand (below) and ``C`` per noise mode, within confidence bounds computed from the
+   with ``A, B`` derived by hand (below) and ``C`` per noise model and mode (position: ``s [I; 0]``;
+   actuator: ``s B``, exact here because F is linear in u), within confidence bounds computed from the
    exact covariance (a χ² bound on the whitened mean; χ² bounds on the whitened sample variances and the
-   Wishart likelihood-ratio statistic for the whole covariance), Bonferroni-corrected over stages.
+   Wishart likelihood-ratio statistic for the whole covariance), Bonferroni-corrected over stages. The bounds
+   have power: the other reading, the other model, and W off by 10 % are rejected.
+   The last-step noise floor of a task is checked against the one-step Monte-Carlo covariance on a
+   nonlinear arm, and friction and the one-step actuation delay against their definitions.
 3. Divergence: a policy that blows one sample up flags it, does not crash, and leaves the others bitwise
    unchanged.
 4. ``NoiseBank``: same seed, same draws; two controllers of one comparison see the same ``X0`` and noise.
@@ -26,14 +30,16 @@ import pytest
 from scipy import stats
 
 from hccbench import registry
-from hccbench.robot import Robot
+from hccbench.robot import Robot, TaskMapSpec
 from hccbench.sim import (
     DIVERGENCE_BOUND,
     BatchPolicy,
     NoiseBank,
     Plant,
     initial_states,
+    last_step_floor,
     linearize,
+    noise_inputs,
     psd_factor,
     rollout,
 )
@@ -66,8 +72,9 @@ def _rel_err(actual: np.ndarray, expected: np.ndarray) -> float:
 def test_step_jacobians_match_finite_differences(robot: Robot) -> None:
     rng = np.random.default_rng(11)
     lo, hi = np.maximum(robot.q_lower, -np.pi), np.minimum(robot.q_upper, np.pi)
-    for substeps in (1, 4):
-        plant = Plant(robot, dt=0.033, substeps=substeps)
+    friction = rng.uniform(0.1, 2.0, robot.n)  # N·m·s/rad: the mismatch plant's viscous friction
+    for substeps, D in ((1, None), (4, None), (4, friction)):
+        plant = Plant(robot, dt=0.033, substeps=substeps, friction=D)
         for _ in range(2):
             q, v = rng.uniform(lo, hi), rng.uniform(-1, 1, robot.n)
             u = robot.bias(q, np.zeros(robot.n)) + rng.uniform(-5, 5, robot.n)  # near gravity compensation
@@ -75,8 +82,8 @@ def test_step_jacobians_match_finite_differences(robot: Robot) -> None:
             F, A, B = plant.step_jacobians(x, u)
             np.testing.assert_allclose(F, plant.step(x, u), rtol=0, atol=1e-12)
             A_fd, B_fd = _fd_jacobians(plant, x, u, FD_STEP)
-            assert _rel_err(A, A_fd) < JAC_RTOL, (robot.name, substeps, _rel_err(A, A_fd))
-            assert _rel_err(B, B_fd) < JAC_RTOL, (robot.name, substeps, _rel_err(B, B_fd))
+            assert _rel_err(A, A_fd) < JAC_RTOL, (robot.name, substeps, D is None, _rel_err(A, A_fd))
+            assert _rel_err(B, B_fd) < JAC_RTOL, (robot.name, substeps, D is None, _rel_err(B, B_fd))
 
 
 def test_linearize_stacks_step_jacobians(robot: Robot) -> None:
@@ -98,6 +105,21 @@ def test_noise_input_matrix() -> None:
     for mode, scale in (("intensity", np.sqrt(0.04)), ("per-step", 1.0)):
         C = Plant(robot, dt=0.04, W=np.eye(n), noise_mode=mode).C
         assert np.allclose(C, np.vstack([scale * np.eye(n), np.zeros((n, n))]), atol=1e-15)
+    # actuator model: C_τ = s B_τ per stage, s = 1/√Δt (intensity) or 1; no constant C
+    X = np.zeros((4, 2 * n))
+    U = np.ones((3, n))
+    for mode, scale in (("intensity", 1.0 / np.sqrt(0.04)), ("per-step", 1.0)):
+        plant = Plant(robot, dt=0.04, W=np.eye(n), noise_mode=mode, noise_model="actuator")
+        Cs = noise_inputs(plant, X, U)
+        _, B = linearize(plant, X, U)
+        assert Cs.shape == (3, 2 * n, n) and np.array_equal(Cs, scale * B)
+        with pytest.raises(ValueError, match="per-stage"):
+            _ = plant.C
+    pos = Plant(robot, dt=0.04, W=np.eye(n))
+    assert np.array_equal(noise_inputs(pos, X, U), np.broadcast_to(pos.C, (3, 2 * n, n)))
+    for bad in ({"noise_model": "torque"}, {"noise_mode": "per-second"}, {"delay": 2}):
+        with pytest.raises(ValueError):
+            Plant(robot, dt=0.04, **bad)
 
 
 # ---------------------------------------------------------------------------------- 2. linear Monte Carlo
@@ -107,6 +129,7 @@ DT, SUBSTEPS, HORIZON, SAMPLES = 0.05, 4, 20, 4000
 Q_MEAN = np.array([0.5, -0.3])  # m
 Q_COV = np.array([[0.05, 0.01], [0.01, 0.02]])  # m²
 W = np.array([[0.2, 0.05], [0.05, 0.1]])  # m²/s (intensity) or m² per step (per-step)
+W_ACT = np.array([[40.0, 10.0], [10.0, 20.0]])  # actuator model: N²·s (intensity) or N² per step (per-step)
 K = np.array([[-30.0, 4.0, -12.0, 1.0], [2.0, -15.0, 0.5, -6.0]])  # N/m, N·s/m: u = K x + u_ff
 U_FF = np.array([1.5, -0.5])  # N
 ALPHA = 1e-3  # family-wise false-alarm probability of each statistical test over all stages
@@ -137,10 +160,20 @@ def exact_AB() -> tuple[np.ndarray, np.ndarray]:
     return A, B
 
 
-def exact_moments(mode: str, W_model: np.ndarray = W) -> tuple[np.ndarray, np.ndarray]:
-    """Exact mean (N+1, 4) and covariance (N+1, 4, 4) of the closed loop."""
+def exact_moments(
+    mode: str, W_model: np.ndarray | None = None, model: str = "position"
+) -> tuple[np.ndarray, np.ndarray]:
+    """Exact mean (N+1, 4) and covariance (N+1, 4, 4) of the closed loop.
+
+    Position noise: ``C = s [I; 0]``, ``s = √Δt`` or 1; actuator noise ``x⁺ = A x + B (u + s W^{1/2} ξ)``:
+    ``C = s B``, ``s = 1/√Δt`` or 1 (intensity or per-step).
+    """
     A, B = exact_AB()
-    C = np.vstack([(np.sqrt(DT) if mode == "intensity" else 1.0) * np.eye(2), np.zeros((2, 2))])
+    W_model = (W if model == "position" else W_ACT) if W_model is None else W_model
+    if model == "position":
+        C = np.vstack([(np.sqrt(DT) if mode == "intensity" else 1.0) * np.eye(2), np.zeros((2, 2))])
+    else:
+        C = (1.0 / np.sqrt(DT) if mode == "intensity" else 1.0) * B
     Acl = A + B @ K
     mu = [np.concatenate([Q_MEAN, np.zeros(2)])]
     cov = [np.block([[Q_COV, np.zeros((2, 2))], [np.zeros((2, 2)), np.zeros((2, 2))]])]
@@ -212,40 +245,52 @@ def check_statistics(st: dict[str, np.ndarray], S: int, d: int, alpha: float = A
     return fails
 
 
-@pytest.fixture(scope="module", params=["intensity", "per-step"])
-def linear_mc(request: pytest.FixtureRequest) -> tuple[str, np.ndarray]:
-    mode = request.param
-    plant = Plant(linear_robot(), DT, SUBSTEPS, W=W, noise_mode=mode)
+@pytest.fixture(
+    scope="module",
+    params=[("position", "intensity"), ("position", "per-step"), ("actuator", "intensity"), ("actuator", "per-step")],
+    ids=lambda p: "-".join(p),
+)
+def linear_mc(request: pytest.FixtureRequest) -> tuple[str, str, np.ndarray]:
+    model, mode = request.param
+    Wm = W if model == "position" else W_ACT
+    plant = Plant(linear_robot(), DT, SUBSTEPS, W=Wm, noise_mode=mode, noise_model=model)
     bank = NoiseBank.draw(seed=2024, samples=SAMPLES, horizon=HORIZON, r0=2, nw=2)
     X0 = initial_states(Q_MEAN, Q_COV, bank)
     ro = rollout(plant, AffinePolicy(K, U_FF), X0, bank, HORIZON)
     assert not ro.diverged.any()
-    return mode, ro.X
+    return model, mode, ro.X
 
 
-def test_monte_carlo_matches_exact_moments(linear_mc: tuple[str, np.ndarray]) -> None:
-    mode, X = linear_mc
-    mu, cov = exact_moments(mode)
+def test_monte_carlo_matches_exact_moments(linear_mc: tuple[str, str, np.ndarray]) -> None:
+    model, mode, X = linear_mc
+    mu, cov = exact_moments(mode, model=model)
     # τ = 0: q0 ~ N(μ, Σ_q0) and q̇0 = 0 exactly
     assert np.all(X[:, 0, 2:] == 0.0)
     st = mc_statistics(X, mu, cov)
     fails = check_statistics(st, SAMPLES, 4)
-    assert not fails, f"{mode}: " + "; ".join(fails)
+    assert not fails, f"{model} {mode}: " + "; ".join(fails)
     # per-component 99 % normal intervals for the mean: report coverage (correlated across stages)
     coverage = float(np.mean(np.abs(st["z"]) < stats.norm.ppf(0.995)))
     assert coverage > 0.9, coverage
 
 
-def test_monte_carlo_rejects_wrong_model(linear_mc: tuple[str, np.ndarray]) -> None:
-    """The bounds have power: the other noise reading, or W off by 15 %, is rejected."""
-    mode, X = linear_mc
+def test_monte_carlo_rejects_wrong_model(linear_mc: tuple[str, str, np.ndarray]) -> None:
+    """The bounds have power: the other noise reading, the other noise model, or W off by 10 %, is rejected."""
+    model, mode, X = linear_mc
     other = "per-step" if mode == "intensity" else "intensity"
-    mu, cov = exact_moments(other)
+    mu, cov = exact_moments(other, model=model)
     assert check_statistics(mc_statistics(X, mu, cov), SAMPLES, 4)
-    mu, cov = exact_moments(mode, W_model=1.15 * W)
+    Wm = W if model == "position" else W_ACT
+    mu, cov = exact_moments(mode, W_model=1.10 * Wm, model=model)
+    assert check_statistics(mc_statistics(X, mu, cov), SAMPLES, 4), "10 % more W not detected"
+    mu, cov = exact_moments(mode, W_model=0.90 * Wm, model=model)
+    assert check_statistics(mc_statistics(X, mu, cov), SAMPLES, 4), "10 % less W not detected"
+    # the same W read by the other model (position noise of intensity W_ACT, or vice versa)
+    other_model = "actuator" if model == "position" else "position"
+    mu, cov = exact_moments(mode, W_model=Wm, model=other_model)
     assert check_statistics(mc_statistics(X, mu, cov), SAMPLES, 4)
     # a wrong mean (feedforward ignored) is rejected too
-    mu, cov = exact_moments(mode)
+    mu, cov = exact_moments(mode, model=model)
     A, B = exact_AB()
     Acl = A + B @ K
     mu_wrong = [mu[0]]
@@ -332,3 +377,100 @@ def test_controllers_share_initial_states_and_noise() -> None:
             for k in range(8):
                 noise[s, k] = ro.X[s, k + 1] - plant.step(ro.X[s, k], ro.U[s, k])
         np.testing.assert_allclose(noise, expected, rtol=0, atol=1e-12)  # ...but see the same noise
+
+
+# ---------------------------------------------------------------------------------- 5. noise floors
+@pytest.mark.parametrize("model", ["position", "actuator"])
+def test_last_step_floor_is_the_one_step_covariance(model: str) -> None:
+    """The floor ``J [I 0] C W Cᵀ [I 0]ᵀ Jᵀ`` is the EE covariance one noisy step after a fixed state (Panda).
+
+    From one state ``x`` and torque ``u`` (gravity compensation plus a push), 4000 noisy steps of the
+    nonlinear plant give EE positions whose sample covariance must match the floor at ``q_N = F(x, u)_q``
+    (Wishart likelihood-ratio bound at level 1e-3; the noise is small enough that the curvature of F and g
+    changes the covariance by far less than its Monte-Carlo error). For the position model the floor is
+    also ``J W Jᵀ Δt`` exactly.
+    """
+    robot = registry.load("robots", "panda")()
+    n, dt, S = robot.n, 0.033, 4000
+    Wm = 0.01 * np.eye(n) if model == "position" else np.diag(np.linspace(0.002, 0.02, n))  # rad²/s, (N·m)²·s
+    plant = Plant(robot, dt, 4, W=Wm, noise_model=model)
+    q = robot.q_default + 0.1
+    x = np.concatenate([q, np.linspace(-0.3, 0.3, n)])
+    u = robot.bias(q, np.zeros(n)) + 1.0
+    xN, _, B = plant.step_jacobians(x, u)
+    spec = TaskMapSpec("frame", "ee")
+    JN = robot.task_jacobian(xN[:n], spec)
+    floor = last_step_floor(JN, plant.noise_input(B), Wm)
+    if model == "position":
+        np.testing.assert_allclose(floor, JN @ Wm @ JN.T * dt, rtol=1e-12, atol=0)
+    bank = NoiseBank.draw(seed=9, samples=S, horizon=1, r0=0, nw=n)
+    ro = rollout(plant, ConstantPolicy(u), np.tile(x, (S, 1)), bank, 1)
+    ee = np.array([robot.task_value(xs[:n], spec) for xs in ro.X[:, 1]])
+    L = np.linalg.cholesky(floor)
+    Y = np.linalg.solve(L, (ee - ee.mean(axis=0)).T).T
+    Sw = np.cov(Y, rowvar=False)
+    lrt = (S - 1) * (np.trace(Sw) - np.linalg.slogdet(Sw)[1] - 3)
+    assert lrt < stats.chi2.ppf(1 - ALPHA, 6), (model, np.diag(np.cov(ee, rowvar=False)), np.diag(floor))
+    # and a floor off by 10 % is rejected
+    Y = np.linalg.solve(np.sqrt(1.1) * L, (ee - ee.mean(axis=0)).T).T
+    Sw = np.cov(Y, rowvar=False)
+    assert (S - 1) * (np.trace(Sw) - np.linalg.slogdet(Sw)[1] - 3) > stats.chi2.ppf(1 - ALPHA, 6)
+
+
+class ConstantPolicy(BatchPolicy):
+    """The same torque for every sample and stage."""
+
+    def __init__(self, u: np.ndarray):
+        self.u = u
+
+    def act(self, k: int, X: np.ndarray) -> np.ndarray:
+        return np.tile(self.u, (X.shape[0], 1))
+
+
+# ---------------------------------------------------------------------------------- 6. friction and delay
+def test_friction_is_a_viscous_torque() -> None:
+    """With one substep, friction ``D`` is exactly the torque ``−D q̇`` added to the command."""
+    robot = registry.load("robots", "ur5")()
+    n = robot.n
+    D = np.linspace(0.5, 3.0, n)  # N·m·s/rad
+    x = np.concatenate([robot.q_default, np.linspace(-1.0, 1.0, n)])
+    u = robot.bias(robot.q_default, np.zeros(n))
+    with_friction = Plant(robot, 0.033, 1, friction=D).step(x, u)
+    np.testing.assert_allclose(with_friction, Plant(robot, 0.033, 1).step(x, u - D * x[n:]), rtol=0, atol=1e-13)
+    # with substeps the friction torque follows the velocity inside the interval: less braking than −D q̇0
+    four = Plant(robot, 0.033, 4, friction=D).step(x, u)
+    assert not np.allclose(four, Plant(robot, 0.033, 4).step(x, u - D * x[n:]), rtol=0, atol=1e-9)
+
+
+class StagePolicy(BatchPolicy):
+    """A different torque at every stage (stage k: ``u0 + k``), the same for every sample."""
+
+    def __init__(self, u0: np.ndarray):
+        self.u0 = u0
+
+    def act(self, k: int, X: np.ndarray) -> np.ndarray:
+        return np.tile(self.u0 + k, (X.shape[0], 1))
+
+
+@pytest.mark.parametrize("model", ["position", "actuator"])
+def test_one_step_delay_applies_the_previous_command(model: str) -> None:
+    """``delay = 1``: interval k holds command k − 1 (interval 0 holds command 0); same noise draws."""
+    robot = linear_robot()
+    Wm = W if model == "position" else W_ACT
+    bank = NoiseBank.draw(seed=4, samples=3, horizon=6, r0=2, nw=2)
+    X0 = initial_states(Q_MEAN, Q_COV, bank)
+    delayed = Plant(robot, DT, SUBSTEPS, W=Wm, noise_model=model, delay=1)
+    prompt = Plant(robot, DT, SUBSTEPS, W=Wm, noise_model=model)
+    pol = StagePolicy(np.array([1.0, -2.0]))
+    ro = rollout(delayed, pol, X0, bank, 6)
+    ref = rollout(prompt, pol, X0, bank, 6)
+    assert np.array_equal(ro.U, ref.U)  # the recorded commands are the policy's
+    A, B = exact_AB()
+    C = np.vstack([np.sqrt(DT) * np.eye(2), np.zeros((2, 2))]) if model == "position" else B / np.sqrt(DT)
+    Wh = psd_factor(Wm)
+    x = X0.copy()
+    for k in range(6):
+        applied = pol.u0 + max(k - 1, 0)
+        x = x @ A.T + applied @ B.T + (bank.xi[:, k] @ Wh.T) @ C.T
+        np.testing.assert_allclose(ro.X[:, k + 1], x, rtol=0, atol=1e-10)
+    assert not np.allclose(ro.X[:, 2], ref.X[:, 2])
