@@ -3,7 +3,8 @@
 :func:`evaluate` builds the scenario of a task stack, draws ONE noise bank ``scenario.bank(seed, samples)``
 shared by every controller, prepares each controller (or takes a policy already prepared elsewhere: the SDP
 solve does not depend on the seed, so the harness solves it once per problem, :func:`prepare`, and ships the
-pickled :class:`~hccbench.controller.Policy`), runs :func:`hccbench.sim.rollout` on the nonlinear plant with
+pickled :class:`~hccbench.controller.Policy`), runs :func:`hccbench.sim.rollout` on the nonlinear simulation
+plant ``scenario.sim_plant`` (the nominal plant, or the mismatched one the stack states) with
 the scenario's torque limit (clipping counted), computes the task states, adds the noise-free reference
 ("osc w/o", from ``scenario.X_ref``) and the metrics of :func:`hccbench.metrics.compute_metrics`.
 
@@ -166,7 +167,7 @@ def _simulate(sc: Scenario, req: RunRequest, bank: Any, X0: np.ndarray) -> Contr
         return run
     t0 = time.perf_counter()
     try:
-        run.rollouts = rollout(sc.plant, pol.policy, X0, bank, sc.N, sc.torque_limit)
+        run.rollouts = rollout(sc.sim_plant, pol.policy, X0, bank, sc.N, sc.torque_limit)  # mismatched if stated
         run.task_states = sc.task_states(run.rollouts.X)
     except MemoryError:
         raise

@@ -1,7 +1,9 @@
 """A scenario: one task stack made concrete on its robot, with references and the noise-free rollout.
 
 Every controller of a comparison is prepared from the same :class:`Scenario` and simulated on the same
-plant with the same noise bank (common random numbers).
+plant with the same noise bank (common random numbers). The controllers use the nominal ``plant``; the
+simulator runs ``sim_plant``, which differs from it when the stack states a model mismatch
+(:mod:`hccbench.mismatch`).
 """
 
 from __future__ import annotations
@@ -11,6 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from hccbench import registry
+from hccbench.mismatch import simulation_plant
 from hccbench.robot import Robot
 from hccbench.sim import NoiseBank, Plant, Rollouts, initial_states, psd_factor, rollout
 from hccbench.splines import CubicReference
@@ -28,8 +31,11 @@ class Scenario:
         q_mean: Mean initial configuration μ_q0 (n,).
         torque_limit: Symmetric torque bound (n,) or None.
         refs: Spline reference per task (from ``g_i(μ_q0)`` to the goal over T = N Δt).
-        X_ref: Noise-free OSC rollout ("OSC w/o") states (N+1, 2n): HCC's linearisation trajectory.
+        X_ref: Noise-free OSC rollout ("OSC w/o") states (N+1, 2n) on the nominal plant: HCC's linearisation
+            trajectory.
         U_ref: Its torques (N, n).
+        sim_plant: The plant the Monte-Carlo runs are simulated on (``plant`` unless the stack states a
+            mismatch).
     """
 
     stack: TaskStack
@@ -40,6 +46,11 @@ class Scenario:
     refs: list[CubicReference]
     X_ref: np.ndarray
     U_ref: np.ndarray
+    sim_plant: Plant | None = None
+
+    def __post_init__(self) -> None:
+        if self.sim_plant is None:
+            self.sim_plant = self.plant
 
     @property
     def N(self) -> int:
@@ -92,13 +103,14 @@ def build_scenario(stack: TaskStack, robot: Robot | None = None) -> Scenario:
     from hccbench.controllers.osc import OSC
 
     robot = robot if robot is not None else registry.load("robots", stack.robot)()
-    plant = Plant(robot, stack.dt, stack.substeps, stack.W, stack.noise_mode)
+    plant = Plant(robot, stack.dt, stack.substeps, stack.W, stack.noise_mode, stack.noise_model)
     q_mean = robot.q_default.copy() if stack.q_mean is None else stack.q_mean.copy()
     tl = stack.torque_limit
     torque_limit = robot.torque_limit.copy() if isinstance(tl, str) else tl
     T = stack.horizon * stack.dt
     refs = [CubicReference(robot.task_value(q_mean, t.map), t.goal.copy(), T) for t in stack.tasks]
-    sc = Scenario(stack, robot, plant, q_mean, torque_limit, refs, np.empty(0), np.empty(0))
+    sim_plant = simulation_plant(plant, stack.mismatch)
+    sc = Scenario(stack, robot, plant, q_mean, torque_limit, refs, np.empty(0), np.empty(0), sim_plant)
     osc = OSC().make_policy(sc)
     ro: Rollouts = rollout(plant, osc, sc.x0_mean[None, :], None, stack.horizon, torque_limit)
     sc.X_ref = ro.X[0]

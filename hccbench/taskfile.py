@@ -1,10 +1,11 @@
 """Declarative task stacks (TOML) and their validation.
 
 A task stack fixes everything a comparison needs: the robot, horizon ``N`` and step ``Δt``, the initial
-distribution, the noise model, the ordered tasks (map, goal, terminal covariance ``Σ^d``, chance level
-``η``, weights), the baseline gains and the HCC options. Every key is declared once in :data:`SCHEMA`; the
-loader rejects unknown keys, and docs/tasks.md documents exactly the keys of :data:`SCHEMA` (a test keeps
-the two equal). Errors name the file, the key and what was expected, on one line.
+distribution, the noise model, an optional model mismatch of the simulated plant, the ordered tasks (map,
+goal, terminal covariance ``Σ^d``, chance level ``η``, weights), the baseline gains and the HCC options.
+Every key is declared once in :data:`SCHEMA`; the loader rejects unknown keys, and docs/tasks.md documents
+exactly the keys of :data:`SCHEMA` (a test keeps the two equal). Errors name the file, the key and what was
+expected, on one line.
 """
 
 from __future__ import annotations
@@ -20,7 +21,9 @@ from typing import Any
 import numpy as np
 
 from hccbench.errors import TaskFileError
+from hccbench.mismatch import Mismatch
 from hccbench.robot import TaskMapSpec
+from hccbench.sim import last_step_floor
 
 # section -> key -> (required, kind, one-line meaning). ``kind`` is used in messages and in docs/tasks.md.
 SCHEMA: dict[str, dict[str, tuple[bool, str, str]]] = {
@@ -37,15 +40,40 @@ SCHEMA: dict[str, dict[str, tuple[bool, str, str]]] = {
         "q_cov": (True, "number, list of n, or n x n matrix", "initial configuration covariance Σ_q0"),
     },
     "noise": {
-        "W": (True, "number, list of n, or n x n matrix", "position noise intensity per second (rad²/s)"),
+        "W": (
+            True,
+            "number, list of n, or n x n matrix",
+            "noise intensity: rad²/s (position model) or (N·m)²·s (actuator); per-step mode: rad², (N·m)²",
+        ),
         "mode": (
-            False, "\"intensity\" or \"per-step\"", "intensity: C = √Δt [I;0]; per-step: C = [I;0] (E12)"
+            False,
+            "\"intensity\" or \"per-step\"",
+            "intensity: W per second of simulated time; per-step: per control interval (E12)",
+        ),
+        "model": (
+            False,
+            "\"position\" or \"actuator\"",
+            "position: x⁺ = F(x, u) + s[I;0]w (S-1, default); actuator: x⁺ = F(x, u + s w)",
         ),
     },
     "limits": {
         "torque": (False, "number, list of n, or \"robot\"", "symmetric torque bound |u_j| <= u_max (N·m)"),
-        "joint_limits": (False, "boolean", "HQP enforces the robot's joint position limits (default false)"),
+        "joint_limits": (
+            False,
+            "boolean",
+            "the robot's joint position limits: hard in HQP, chance-constrained in HCC (default false)",
+        ),
         "torque_eta": (False, "number in (0, 1)", "HCC input chance level for torque limits (default 0.95)"),
+        "joint_eta": (
+            False, "number in (0, 1)", "HCC chance level per stage and joint of the joint limits (default 0.95)"
+        ),
+    },
+    "mismatch": {
+        "mass": (False, "number in [0, 1)", "fraction every link mass is off in the simulated plant (default 0)"),
+        "inertia": (False, "number in [0, 1)", "fraction every link rotational inertia is off (default 0)"),
+        "friction": (False, "number >= 0 or list of n", "joint viscous friction D of the simulated plant (N·m·s/rad)"),
+        "delay": (False, "0 or 1", "actuation delay of the simulated plant in control intervals (default 0)"),
+        "seed": (False, "integer >= 0", "seed of the per-link signs of the mass and inertia errors (default 0)"),
     },
     "osc": {
         "kp": (False, "number > 0", "task proportional gain K_p (1/s², default 16)"),
@@ -76,9 +104,11 @@ SCHEMA: dict[str, dict[str, tuple[bool, str, str]]] = {
     },
     "task": {
         "name": (True, "string", "task name (unique in the stack)"),
-        "map": (True, "\"frame\", \"joint\" or \"com\"", "kind of task map g_i"),
-        "frame": (False, "string", "frame name or alias (map = frame)"),
-        "axes": (False, "list of \"x\"/\"y\"/\"z\"", "selected Cartesian axes (map = frame or com)"),
+        "map": (True, "\"frame\", \"joint\", \"com\" or \"orientation\"", "kind of task map g_i"),
+        "frame": (False, "string", "frame name or alias (map = frame or orientation)"),
+        "axes": (
+            False, "list of \"x\"/\"y\"/\"z\"", "selected axes (frame, com) or rotation-vector components (orientation)"
+        ),
         "joints": (False, "list of joint indices", "selected joints (map = joint)"),
         "goal": (True, "list of n_i numbers", "goal ϑ^goal_i of the spline reference"),
         "sigma_d": (
@@ -87,7 +117,16 @@ SCHEMA: dict[str, dict[str, tuple[bool, str, str]]] = {
         "eta": (False, "number in (0, 1)", "chance level η_i (default 0.99)"),
         "eps": (False, "number > 0", "chance radius ε_i (default max(χ_{d_i}^{-1}(η_i), ε_{i-1}))"),
         "Rx": (False, "number, list of 2 n_i, or matrix", "task-state weight R_x (default identity)"),
-        "Ru": (False, "number, list of n, or matrix", "joint-torque weight R_u (default identity)"),
+        "Ru": (
+            False,
+            "number, list of n, matrix, or {metric = s}",
+            "joint-torque weight R_u (default identity; metric: s M(μ_q0)⁻¹)",
+        ),
+        "Rqd": (
+            False,
+            "number, list of n, matrix, or {metric = s}",
+            "joint-velocity weight R_q̇ on q̇ in the level's cost (default 0; metric: s M(μ_q0))",
+        ),
     },
 }
 
@@ -109,8 +148,10 @@ _CHOICES: dict[tuple[str, str], tuple[str, ...]] = {
     ("hcc", "chance_state"): ("full", "position"),
     ("hcc", "execution"): ("reconstruction", "markov"),
     ("hcc", "target"): ("reference", "goal"),
-    ("task", "map"): ("frame", "joint", "com"),
+    ("noise", "model"): ("position", "actuator"),
+    ("task", "map"): ("frame", "joint", "com", "orientation"),
 }
+SECTIONS = tuple(SCHEMA)
 
 
 @dataclass(frozen=True)
@@ -126,6 +167,7 @@ class TaskSpec:
         eps: Chance radius ``ε_i`` (None: the chi rule of docs/method.md section 4).
         Rx: Task-state weight (2 n_i x 2 n_i).
         Ru: Joint-torque weight (n x n).
+        Rqd: Joint-velocity weight (n x n) on ``q̇`` in this level's cost (None: 0).
     """
 
     name: str
@@ -136,6 +178,7 @@ class TaskSpec:
     eps: float | None = None
     Rx: np.ndarray | None = None
     Ru: np.ndarray | None = None
+    Rqd: np.ndarray | None = None
 
     @property
     def dim(self) -> int:
@@ -170,6 +213,9 @@ class TaskStack:
     hqp_damping: tuple[float, ...] | None = None  # None: the strict HQP (no damping)
     hqp_null_damping: float = 0.0
     hcc: dict[str, Any] = field(default_factory=lambda: dict(HCC_DEFAULTS))
+    noise_model: str = "position"  # "position" (S-1) or "actuator" (hccbench.sim)
+    joint_eta: float = 0.95  # HCC chance level of the joint position limits (when joint_limits)
+    mismatch: Mismatch | None = None  # the simulated plant's mismatch (None: the nominal plant)
 
     def with_overrides(self, **kw: Any) -> TaskStack:
         """Copy with fields replaced (e.g. ``horizon`` for a shorter suite cell)."""
@@ -184,7 +230,12 @@ class TaskStack:
             if isinstance(v, np.ndarray):
                 return v.tolist()
             if isinstance(v, TaskMapSpec):
-                return {"kind": v.kind, "target": v.target, "axes": list(v.axes), "joints": list(v.joints)}
+                out = {"kind": v.kind, "target": v.target, "axes": list(v.axes), "joints": list(v.joints)}
+                if v.reference:
+                    out["reference"] = list(v.reference)
+                return out
+            if isinstance(v, Mismatch):
+                return {k: conv(getattr(v, k)) for k in v.__dataclass_fields__}
             if isinstance(v, tuple | list):
                 return [conv(x) for x in v]
             if isinstance(v, dict):
@@ -291,8 +342,9 @@ def parse_task_stack(doc: dict[str, Any], path: str, name: str, robot: Any | Non
     """
     ctx = _Ctx(path)
     for sec in doc:
-        if sec not in ("stack", "initial", "noise", "limits", "osc", "hqp", "hcc", "task"):
-            raise ctx.fail(sec, "unknown section (valid: stack, initial, noise, limits, osc, hqp, hcc, [[task]])")
+        if sec not in SECTIONS:
+            valid = ", ".join(x if x != "task" else "[[task]]" for x in SECTIONS)
+            raise ctx.fail(sec, f"unknown section (valid: {valid})")
     for sec in ("stack", "initial", "noise"):
         if sec not in doc:
             raise ctx.fail(sec, "missing required section")
@@ -328,6 +380,7 @@ def parse_task_stack(doc: dict[str, Any], path: str, name: str, robot: Any | Non
     _check_keys(ctx, "noise", nz, "noise")
     W = ctx.matrix("noise.W", nz["W"], n, psd="psd")
     mode = ctx.choice("noise", "mode", nz.get("mode", "intensity"))
+    noise_model = ctx.choice("noise", "model", nz.get("model", "position"))
 
     lim = doc.get("limits", {})
     _check_keys(ctx, "limits", lim, "limits")
@@ -346,6 +399,9 @@ def parse_task_stack(doc: dict[str, Any], path: str, name: str, robot: Any | Non
     teta = ctx.number(
         "limits.torque_eta", lim.get("torque_eta", 0.95), lambda x: 0 < x < 1, "a number in (0, 1)"
     )
+    jeta = ctx.number("limits.joint_eta", lim.get("joint_eta", 0.95), lambda x: 0 < x < 1, "a number in (0, 1)")
+    mismatch = _parse_mismatch(ctx, doc.get("mismatch"), n)
+    q0 = robot.q_default if q_mean is None else q_mean  # where the metric weights and orientation references live
 
     tasks_doc = doc.get("task")
     if not isinstance(tasks_doc, list) or not tasks_doc:
@@ -360,6 +416,12 @@ def parse_task_stack(doc: dict[str, Any], path: str, name: str, robot: Any | Non
             raise ctx.fail(f"{where}.name", f"expected a unique string, got {tname!r}")
         seen.add(tname)
         kind = ctx.choice("task", "map", td["map"])
+        if kind == "joint" and "axes" in td:
+            raise ctx.fail(f"{where}.axes", "not used by map = joint (select with joints)")
+        if kind != "joint" and "joints" in td:
+            raise ctx.fail(f"{where}.joints", f"not used by map = {kind} (select with axes)")
+        if kind in ("joint", "com") and "frame" in td:
+            raise ctx.fail(f"{where}.frame", f"not used by map = {kind}")
         if kind == "joint":
             js = td.get("joints")
             if not isinstance(js, list) or not js or not all(isinstance(j, int) and 0 <= j < n for j in js):
@@ -376,14 +438,17 @@ def parse_task_stack(doc: dict[str, Any], path: str, name: str, robot: Any | Non
             if not axes:
                 raise ctx.fail(f"{where}.axes", "expected at least one axis")
             target = td.get("frame", "")
-            if kind == "frame":
+            reference: tuple[float, ...] = ()
+            if kind in ("frame", "orientation"):
                 if not isinstance(target, str) or not target:
-                    raise ctx.fail(f"{where}.frame", "expected a frame name (map = frame)")
+                    raise ctx.fail(f"{where}.frame", f"expected a frame name (map = {kind})")
                 try:
                     robot.frame_id(target)
                 except Exception as exc:
                     raise ctx.fail(f"{where}.frame", str(exc)) from exc
-            spec = TaskMapSpec(kind, target=target, axes=axes)  # type: ignore[arg-type]
+                if kind == "orientation":  # R_ref: the frame's orientation at μ_q0, so that g_i(μ_q0) = 0
+                    reference = tuple(float(x) for x in robot.frame_rotation(q0, target).ravel())
+            spec = TaskMapSpec(kind, target=target, axes=axes, reference=reference)  # type: ignore[arg-type]
         ni = spec.dim
         goal = ctx.vector(f"{where}.goal", td["goal"], ni)
         sigma_d = ctx.matrix(f"{where}.sigma_d", td["sigma_d"], ni)
@@ -392,8 +457,9 @@ def parse_task_stack(doc: dict[str, Any], path: str, name: str, robot: Any | Non
         if eps is not None:
             eps = ctx.number(f"{where}.eps", eps, lambda x: x > 0, "a positive number")
         Rx = ctx.matrix(f"{where}.Rx", td.get("Rx", 1.0), 2 * ni, psd="psd")
-        Ru = ctx.matrix(f"{where}.Ru", td.get("Ru", 1.0), n, psd="psd")
-        tasks.append(TaskSpec(tname, spec, goal, sigma_d, eta, eps, Rx, Ru))
+        Ru = _joint_weight(ctx, f"{where}.Ru", td.get("Ru", 1.0), robot, q0, inverse=True)
+        Rqd = None if "Rqd" not in td else _joint_weight(ctx, f"{where}.Rqd", td["Rqd"], robot, q0, inverse=False)
+        tasks.append(TaskSpec(tname, spec, goal, sigma_d, eta, eps, Rx, Ru, Rqd))
 
     osc = doc.get("osc", {})
     _check_keys(ctx, "osc", osc, "osc")
@@ -449,15 +515,61 @@ def parse_task_stack(doc: dict[str, Any], path: str, name: str, robot: Any | Non
         hqp_damping=hdamp,
         hqp_null_damping=hnull,
         hcc=hcc,
+        noise_model=noise_model,
+        joint_eta=jeta,
+        mismatch=mismatch,
     )
+
+
+def _joint_weight(ctx: _Ctx, key: str, v: Any, robot: Any, q0: np.ndarray, inverse: bool) -> np.ndarray:
+    """A joint-space weight (n x n, PSD): a matrix entry, or ``{metric = s}``.
+
+    The metric form is ``s M(μ_q0)^{-1}`` for torques (``inverse``; a torque then costs what the joint
+    accelerations it causes cost, ``δuᵀ M^{-1} δu``, per N·m² of unit inertia) and ``s M(μ_q0)`` for joint
+    velocities (twice the kinetic energy), with ``M`` the robot's inertia (rotor inertia included).
+    """
+    if isinstance(v, dict):
+        if set(v) != {"metric"}:
+            raise ctx.fail(key, f"expected a table {{metric = s}} with only the key 'metric', got keys {sorted(v)}")
+        scale = ctx.number(f"{key}.metric", v["metric"], lambda x: x > 0, "a positive number")
+        M = robot.mass_matrix(q0)
+        W = np.linalg.inv(M) if inverse else M
+        return scale * 0.5 * (W + W.T)
+    return ctx.matrix(key, v, robot.n, psd="psd")
+
+
+def _parse_mismatch(ctx: _Ctx, doc: Any, n: int) -> Mismatch | None:
+    """The ``[mismatch]`` section (None when absent)."""
+    if doc is None:
+        return None
+    _check_keys(ctx, "mismatch", doc, "mismatch")
+    frac = lambda x: 0 <= x < 1  # noqa: E731
+    mass = ctx.number("mismatch.mass", doc.get("mass", 0.0), frac, "a number in [0, 1)")
+    inertia = ctx.number("mismatch.inertia", doc.get("inertia", 0.0), frac, "a number in [0, 1)")
+    f = doc.get("friction", 0.0)
+    if _is_number(f):
+        friction = (ctx.number("mismatch.friction", f, lambda x: x >= 0, "a number >= 0"),)
+    else:
+        vec = ctx.vector("mismatch.friction", f, n)
+        if np.any(vec < 0):
+            raise ctx.fail("mismatch.friction", f"expected coefficients >= 0 N·m·s/rad, got {f!r}")
+        friction = tuple(float(x) for x in vec)
+    delay = doc.get("delay", 0)
+    if isinstance(delay, bool) or delay not in (0, 1):
+        raise ctx.fail("mismatch.delay", f"expected 0 or 1 control intervals, got {delay!r}")
+    seed = doc.get("seed", 0)
+    if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
+        raise ctx.fail("mismatch.seed", f"expected an integer >= 0, got {seed!r}")
+    return Mismatch(mass, inertia, friction if any(friction) else (), int(delay), seed)
 
 
 def noise_floors(stack: TaskStack, robot: Any) -> list[np.ndarray]:
     """Last-step noise floor of every task's terminal position covariance.
 
     The noise of the last interval enters ``x_N`` after the last control, so no policy can remove it:
-    ``Σ_{i,N} ⪰ J_i(q^d_N) W J_i(q^d_N)ᵀ · s`` with ``s = Δt`` (intensity) or ``1`` (per-step reading), at the
-    terminal configuration of the noise-free reference rollout.
+    ``Σ_{i,N} ⪰ J_i(q^d_N) [I 0] C_{N−1} W C_{N−1}ᵀ [I 0]ᵀ J_i(q^d_N)ᵀ`` at the noise-free reference
+    (:func:`hccbench.sim.last_step_floor`): ``J W Jᵀ · s`` with ``s = Δt`` (intensity) or ``1`` (per-step) for the
+    position model, and ``C_{N−1} = s B_{N−1}`` (``s = 1/√Δt`` or 1) for the actuator model.
 
     Returns:
         One (n_i x n_i) floor per task.
@@ -466,11 +578,24 @@ def noise_floors(stack: TaskStack, robot: Any) -> list[np.ndarray]:
 
     sc = build_scenario(stack, robot=robot)
     qN = sc.X_ref[-1][: robot.n]
-    scale = stack.dt if stack.noise_mode == "intensity" else 1.0
+    _, _, B_last = sc.plant.step_jacobians(sc.X_ref[-2], sc.U_ref[-1])
+    C_last = sc.plant.noise_input(B_last)
+    return [last_step_floor(robot.task_jacobian(qN, t.map), C_last, stack.W) for t in stack.tasks]
+
+
+def floor_ratios(stack: TaskStack, robot: Any) -> list[float]:
+    """Per task, how far the bound lies above its last-step floor: the largest ``r`` with ``Σ^d ⪰ r · floor``.
+
+    ``r = 1 / λ_max(L⁻¹ F L⁻ᵀ)`` with ``Σ^d = L Lᵀ`` and ``F`` the floor (:func:`noise_floors`); ``inf`` when the
+    floor is zero. The built-in stacks keep ``r ≥ 1.5`` (issue 12): a bound at the floor leaves a controller
+    nothing to do but cancel the last interval's noise, which none can.
+    """
     out = []
-    for t in stack.tasks:
-        J = robot.task_jacobian(qN, t.map)
-        out.append(scale * J @ stack.W @ J.T)
+    for t, floor in zip(stack.tasks, noise_floors(stack, robot), strict=True):
+        L = np.linalg.cholesky(t.sigma_d)
+        Li = np.linalg.inv(L)
+        top = float(np.linalg.eigvalsh(Li @ floor @ Li.T).max())
+        out.append(math.inf if top <= 0.0 else 1.0 / top)
     return out
 
 
@@ -480,11 +605,12 @@ def check_noise_floors(stack: TaskStack, robot: Any) -> None:
         gap = np.linalg.eigvalsh(t.sigma_d - floor).min()
         if gap < 0:
             dt_factor = " Δt" if stack.noise_mode == "intensity" else ""
+            form = f"J W Jᵀ{dt_factor}" if stack.noise_model == "position" else "J B W Bᵀ Jᵀ / Δt, actuator noise"
             raise TaskFileError(
                 stack.path,
                 f"task[{i}].sigma_d",
                 f"bound {np.diag(t.sigma_d).round(6).tolist()} lies below the last-step noise floor "
-                f"{np.diag(floor).round(6).tolist()} (J W Jᵀ{dt_factor} at "
+                f"{np.diag(floor).round(6).tolist()} ({form} at "
                 f"the terminal reference; smallest eigenvalue of Σ^d − floor {gap:.3g}): infeasible for "
                 "every "
                 "controller; raise sigma_d or lower noise.W",

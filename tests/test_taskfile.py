@@ -159,6 +159,26 @@ EDITS = [
     ),
     ("bad-axis", 'axes = ["x", "z"]', 'axes = ["x", "w"]', "task[0].axes", "axis 'w' is not one of x, y, z"),
     ("duplicate-task", 'name = "cart"', 'name = "ee"', "task[1].name", "unique"),
+    ("wrong-noise-model", 'mode = "intensity"', 'model = "torque"', "noise.model", "one of position, actuator"),
+    ("wrong-joint-eta", "[osc]", "[limits]\njoint_eta = 1.0\n[osc]", "limits.joint_eta", "a number in (0, 1)"),
+    ("mismatch-mass", "[osc]", "[mismatch]\nmass = 1.2\n[osc]", "mismatch.mass", "a number in [0, 1)"),
+    ("mismatch-key", "[osc]", "[mismatch]\nmas = 0.1\n[osc]", "mismatch.mas", "unknown key (valid in [mismatch]"),
+    ("mismatch-friction", "[osc]", "[mismatch]\nfriction = [1.0, 2.0]\n[osc]", "mismatch.friction", "expected 3"),
+    ("mismatch-negative", "[osc]", "[mismatch]\nfriction = -1.0\n[osc]", "mismatch.friction", "a number >= 0"),
+    ("mismatch-delay", "[osc]", "[mismatch]\ndelay = 2\n[osc]", "mismatch.delay", "expected 0 or 1"),
+    ("mismatch-seed", "[osc]", "[mismatch]\nseed = -3\n[osc]", "mismatch.seed", "an integer >= 0"),
+    ("metric-key", "Ru = 1.0", "Ru = {metrik = 0.01}", "task[0].Ru", "only the key 'metric'"),
+    ("metric-value", "Ru = 1.0", "Ru = {metric = -1}", "task[0].Ru.metric", "a positive number"),
+    ("rqd-shape", "Ru = 1.0", "Rqd = [1.0, 2.0]", "task[0].Rqd", "expected 3 numbers, got 2"),
+    ("axes-on-joint", "joints = [0]", 'joints = [0]\naxes = ["x"]', "task[1].axes", "not used by map = joint"),
+    ("frame-on-joint", "joints = [0]", 'joints = [0]\nframe = "ee"', "task[1].frame", "not used by map = joint"),
+    (
+        "orientation-frame",
+        'map = "frame"\nframe = "ee"',
+        'map = "orientation"\nframe = "hand"',
+        "task[0].frame",
+        "has no frame 'hand'",
+    ),
     ("toml-syntax", "horizon = 30", "horizon = = 30", "stack.horizon", "TOML syntax error"),
     ("toml-syntax-task", "goal = [7.0]", "goal = [7.0", "task[1].goal", "TOML syntax error"),
 ]
@@ -212,3 +232,57 @@ def test_dipc_paper_matches_the_paper() -> None:
     # the same file by path gives the same stack
     by_path = load_task_file(str(PAPER))
     assert by_path.config() == stack.config()
+
+
+# ---------------------------------------------------------------------------------------- the issue-12 keys
+def _write(tmp_path: Path, src: str) -> str:
+    path = tmp_path / "stack.toml"
+    path.write_text(src, encoding="utf-8")
+    return str(path)
+
+
+def test_metric_weights_are_the_inertia_at_the_mean(tmp_path: Path) -> None:
+    """``Ru = {metric = s}`` is ``s M(μ_q0)⁻¹`` and ``Rqd = {metric = s}`` is ``s M(μ_q0)`` (DIPC, M by CRBA)."""
+    from hccbench import registry
+
+    src = _edit(PAPER_SRC, "Ru = 1.0", "Ru = {metric = 0.01}\nRqd = {metric = 0.5}")
+    stack = load_task_file(_write(tmp_path, src))
+    robot = registry.load("robots", "dipc")()
+    M = robot.mass_matrix(stack.q_mean)
+    ee, cart = stack.tasks
+    np.testing.assert_allclose(ee.Ru @ M, 0.01 * np.eye(3), rtol=0, atol=1e-12)
+    np.testing.assert_allclose(ee.Rqd, 0.5 * M, rtol=1e-15, atol=0)
+    assert np.allclose(cart.Ru, np.eye(3)) and cart.Rqd is None  # the defaults: identity and no velocity cost
+    stack.config()  # JSON-ready
+
+
+def test_noise_model_limits_and_mismatch_keys(tmp_path: Path) -> None:
+    src = _edit(PAPER_SRC, 'mode = "intensity"', 'mode = "intensity"\nmodel = "actuator"')
+    src = _edit(src, "[osc]", "[limits]\njoint_limits = true\njoint_eta = 0.9\n\n[mismatch]\nmass = 0.1\n"
+                "inertia = 0.2\nfriction = [0.5, 1.0, 1.5]\ndelay = 1\nseed = 7\n\n[osc]")
+    stack = load_task_file(_write(tmp_path, src))
+    assert stack.noise_model == "actuator" and stack.joint_limits and stack.joint_eta == 0.9
+    mm = stack.mismatch
+    assert (mm.mass, mm.inertia, mm.friction, mm.delay, mm.seed) == (0.1, 0.2, (0.5, 1.0, 1.5), 1, 7)
+    assert stack.config()["mismatch"]["friction"] == [0.5, 1.0, 1.5]
+    nominal = resolve_task("dipc_paper")
+    assert nominal.noise_model == "position" and nominal.mismatch is None and nominal.joint_eta == 0.95
+
+
+def test_orientation_task_starts_at_zero(tmp_path: Path) -> None:
+    """``map = "orientation"``: ``R_ref`` is the frame's orientation at μ_q0, so ``g(μ_q0) = 0``."""
+    from hccbench import registry
+    from hccbench.robot import TaskMapSpec
+
+    src = (ROOT / "tasks" / "panda_reach.toml").read_text(encoding="utf-8")
+    src = re.sub(r"^damping = .*$", "", src, flags=re.MULTILINE)  # one entry per level: use the defaults
+    src += '\n[[task]]\nname = "tool"\nmap = "orientation"\nframe = "ee"\naxes = ["x", "y"]\n'
+    src += "goal = [0.1, 0.0]\nsigma_d = 1e-2\n"
+    stack = load_task_file(_write(tmp_path, src), check_floor=False)
+    robot = registry.load("robots", "panda")()
+    tool = stack.tasks[-1]
+    assert tool.map.kind == "orientation" and tool.map.axes == (0, 1) and tool.dim == 2
+    R0 = robot.frame_rotation(robot.q_default, "ee")
+    np.testing.assert_allclose(tool.map.reference_rotation(), R0, rtol=0, atol=1e-15)
+    assert np.abs(robot.task_value(robot.q_default, tool.map)).max() < 1e-12
+    assert robot.task_value(robot.q_default, TaskMapSpec("orientation", "ee")).shape == (3,)
