@@ -25,10 +25,12 @@ from __future__ import annotations
 
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, replace
+from functools import partial
 from typing import Any
 
 from hccbench import registry
 from hccbench.errors import UsageError
+from hccbench.mismatch import mismatched_stack
 from hccbench.taskfile import TaskStack, resolve_task
 
 DEFAULT_SOLVER = "clarabel"  # docs/method.md 8.1
@@ -267,6 +269,28 @@ def _scaling() -> Suite:
     return scaling_suite()
 
 
+def _robustness() -> Suite:
+    """One stack per built-in robot at 0, 5, 10 and 20 % link mass and inertia mismatch (docs/tasks.md).
+
+    The controllers keep the nominal model; only the simulated plant changes (:mod:`hccbench.mismatch`), the same
+    for every controller of a comparison, with the same noise. Stacks at their own horizon, 200 runs, seed 0.
+    """
+    ctrls = (*_DEFAULT_BASELINES, _c("hcc-fast", **SF_STATE))
+    stacks = ("dipc_paper", "panda_reach", "ur5_reach", "z1_reach", "so101_reach", "talos_upper_reach")
+    levels = (0.0, 0.05, 0.10, 0.20)  # fraction of every link's mass and rotational inertia
+    entries = tuple(
+        SuiteEntry(t, ctrls, samples=200, seeds=(0,), optional=True, transform=partial(mismatched_stack, fraction=f))
+        for t in stacks
+        for f in levels
+    )
+    return Suite(
+        "robustness",
+        "model mismatch: one stack per robot, link masses and inertias off by 0/5/10/20 %: osc, hqp, hcc-fast",
+        entries,
+        ctrls,
+    )
+
+
 def _smoke() -> Suite:
     """Seconds: OSC and HQP on the DIPC at N = 10, three seeds, few runs (tests and quick checks)."""
     ctrls = (_c("osc"), _c("hqp"))
@@ -283,6 +307,7 @@ SUITES: dict[str, Callable[[], Suite]] = {
     "paper": _paper,
     "all-robots": _all_robots,
     "scaling": _scaling,
+    "robustness": _robustness,
     "smoke": _smoke,
 }
 
