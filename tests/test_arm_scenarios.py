@@ -1,7 +1,9 @@
 """Arm scenarios with torque limits (issue 7): HCC on each arm, torque chance constraints, HQP bounds, clip counts.
 
-The stacks are the torque-limited fast reaches ``tasks/{panda,ur5,z1}_torque.toml`` (N = 10, 3 levels; the
-history formulation ``hcc`` is the faster one there: 1-3 s against 5-60 s for ``hcc-sf``). Promises are checked
+The stacks are the issue-7 torque-limited fast reaches, frozen as test fixtures
+``tests/fixtures/stacks/{panda,ur5,z1}_torque_n10.toml`` (N = 10, 3 levels; the history formulation ``hcc`` is the
+faster one there: 1-3 s against 5-60 s for ``hcc-sf``); the built-in ``tasks/*_torque.toml`` are the issue-12
+stacks (T = 1.02 s, posture level), on which HQP's exact bounds are checked here. Promises are checked
 on the LINEAR model by Monte Carlo (the HCC policy run on ``δx⁺ = A δx + B δu + C w``, where noise
 reconstruction is exact) with exact binomial (Clopper-Pearson) and chi-square bounds at a Bonferroni-corrected
 level, so that a wrong formulation fails and a right one passes with probability ≥ 1 − 1e-3 per test.
@@ -12,6 +14,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import pickle
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -27,9 +30,16 @@ from hccbench.hcc.torque import prob_within, z_two_sided
 from hccbench.metrics import clip_counts, clopper_pearson
 from hccbench.scenario import build_scenario
 from hccbench.sim import linearize, psd_factor, rollout
-from hccbench.taskfile import resolve_task
+from hccbench.taskfile import load_task_file
 
 ARMS = ("panda", "ur5", "z1")
+STACKS = Path(__file__).parent / "fixtures" / "stacks"
+
+
+def torque_fixture(arm: str):
+    """The frozen issue-7 torque stack of an arm (N = 10)."""
+    return load_task_file(str(STACKS / f"{arm}_torque_n10.toml"))
+
 ALPHA = 1e-3  # family-wise error of each Monte-Carlo test (Bonferroni over its comparisons)
 S_LIN = 4000  # linear-model Monte-Carlo runs
 S_NONLIN = 200  # nonlinear runs (common random numbers with OSC)
@@ -40,7 +50,7 @@ def solved() -> dict[str, tuple]:
     """Per arm: the scenario and the prepared hcc policy of its torque stack (solved once per module)."""
     out = {}
     for arm in ARMS:
-        sc = build_scenario(resolve_task(f"{arm}_torque"))
+        sc = build_scenario(torque_fixture(arm))
         out[arm] = (sc, HCC().prepare(sc))
     return out
 
@@ -161,8 +171,12 @@ def test_hcc_on_arm(arm, solved):
 
 @pytest.mark.parametrize("arm", ARMS)
 def test_hqp_respects_torque_limits_exactly(arm):
-    """On the nonlinear plant HQP's torques never exceed the bounds (nothing to clip), and the bounds bind."""
-    sc = build_scenario(resolve_task(f"{arm}_torque"))
+    """On the nonlinear plant HQP's torques never exceed the bounds (nothing to clip), and the bounds bind.
+
+    On the issue-7 fast stacks, where the bounds bind for HQP in most runs (the issue-12 stacks' bounds sit at
+    1.75 x the reference's peak, which HQP reaches rarely).
+    """
+    sc = build_scenario(torque_fixture(arm))
     pol = HQP().prepare(sc)
     bank = sc.bank(3, 30)
     ro = rollout(sc.plant, pol.policy, sc.initial_states(bank), bank, sc.N, sc.torque_limit)
@@ -244,7 +258,7 @@ def test_clip_counts_in_store_and_report_equal_a_recount(tmp_path, solved):
 @pytest.mark.parametrize("controller", ["hcc", "hcc-sf"])
 def test_reference_torque_at_the_limit_is_infeasible(controller):
     """A stage whose reference torque reaches the bound is infeasible, with a message naming joint and stage."""
-    st = resolve_task("z1_torque")
+    st = torque_fixture("z1")
     lim = np.array(st.torque_limit, dtype=float)
     lim[1] = 15.0  # the reference's joint-1 torque reaches 17.0 N·m at the last stages (clipped to 15)
     sc = build_scenario(dataclasses.replace(st, torque_limit=lim))
@@ -261,7 +275,7 @@ def test_hcc_sf_torque_rows_hold_on_the_linear_model():
     recovered gains; the exact propagation must satisfy (T-1) at κ = margin² (level 1 of 3) and the linear
     Monte Carlo must agree with the predicted per-stage probabilities.
     """
-    sc = build_scenario(resolve_task("ur5_torque"))
+    sc = build_scenario(torque_fixture("ur5"))
     model, tasks = sf.linear_model(sc), sf.tasks_from_scenario(sc)
     opts = sf.options_from_stack(sc)
     assert opts.torque is not None

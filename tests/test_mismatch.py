@@ -101,3 +101,20 @@ def test_controllers_share_noise_on_the_mismatched_plant(model: str) -> None:
                 else:
                     expected = plant.step(X[s, k], held + w[s, k] / np.sqrt(stack.dt))
                     np.testing.assert_allclose(X[s, k + 1], expected, rtol=0, atol=1e-12)
+
+
+def test_robustness_suite_sweeps_every_robot() -> None:
+    """The ``robustness`` suite: one stack per built-in robot at 0/5/10/20 % mass and inertia mismatch."""
+    from hccbench.suites import expand, get_suite
+
+    plans = expand(get_suite("robustness"))
+    by_robot: dict[str, set[float]] = {}
+    for p in plans:
+        mm = p.stack.mismatch
+        assert mm is not None and mm.mass == mm.inertia and not any(mm.friction) and mm.delay == 0
+        assert p.stack.name.endswith(f"-mm{100 * mm.mass:g}")
+        by_robot.setdefault(p.stack.robot, set()).add(mm.mass)
+        assert {c.controller for c in p.cells} >= {"osc", "hqp"}
+    assert set(by_robot) == set(registry.names("robots")) - {"linear2"}
+    assert all(levels == {0.0, 0.05, 0.10, 0.20} for levels in by_robot.values())
+    assert len({p.stack.name for p in plans}) == len(plans)  # every level is its own stack row

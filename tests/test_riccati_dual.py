@@ -20,6 +20,7 @@ What is checked, each against something that would break if the code were wrong:
 from __future__ import annotations
 
 import dataclasses
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -34,6 +35,7 @@ from hccbench.hcc import sf
 from hccbench.scenario import build_scenario
 from hccbench.taskfile import resolve_task
 
+FIXTURE_STACKS = Path(__file__).parent / "fixtures" / "stacks"  # pre-issue-12 arm stacks, frozen
 ROUNDOFF = 1e-9  # relative: what "meets the bound" allows on the exact propagation
 
 
@@ -182,7 +184,7 @@ def test_arm_same_optimum_as_the_sdp_with_the_same_higher_gains():
     """UR5 reach (N = 10), levels EE and elbow: level 1 to 1e-4; level 2 solved by the SDP on the closed loop
     of the dual's level-1 gains reaches the dual's level-2 cost (the lower levels depend on which of the
     non-unique optimal higher gains are fixed, docs/method.md 11)."""
-    sc = scenario("ur5_reach", 10)
+    sc = scenario(str(FIXTURE_STACKS / "ur5_reach_n30.toml"), 10)  # the pre-issue-12 stack (EE, elbow, posture)
     model, tasks, opts = sf.linear_model(sc), sf.tasks_from_scenario(sc), sf.options_from_stack(sc)
     fast = rd.solve_stack(model, tasks[:2], opts)
     assert fast.status == "ok", fast.message
@@ -338,7 +340,7 @@ def test_torque_limits_same_optimum_as_the_sdp_and_met_exactly():
     """Torque chance constraints (T-1) on a UR5 stack (N = 10, 3 levels): every level reaches the SDP path's
     cost on the closed loop of the same higher-level gains, the torque bound is active (ratio ~1) and met
     by the exact propagation, and the dual's solution certifies its cost."""
-    sc = build_scenario(resolve_task("ur5_torque").with_overrides(horizon=10))
+    sc = build_scenario(resolve_task(str(FIXTURE_STACKS / "ur5_torque_n10.toml")))  # the issue-7 fast stack
     model, tasks, opts = sf.linear_model(sc), sf.tasks_from_scenario(sc), sf.options_from_stack(sc)
     assert opts.torque is not None
     fast = rd.solve_stack(model, tasks, opts)

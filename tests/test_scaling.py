@@ -105,7 +105,7 @@ def test_grid_and_suite_agree_on_the_skipped_cells():
 def test_derive_stack():
     st = resolve_task("ur5_reach")
     d = scaling.derive_stack(st, 2, "ur5_torque")
-    assert [t.name for t in d.tasks] == ["ee", "elbow"] and len(d.damping) == 2 and len(d.hqp_damping) == 2
+    assert [t.name for t in d.tasks] == ["ee", "tool"] and len(d.damping) == 2 and len(d.hqp_damping) == 2
     tq = resolve_task("ur5_torque")
     assert np.array_equal(d.tasks[1].Ru, tq.tasks[1].Ru) and d.tasks[0].sigma_d.tolist() == st.tasks[0].sigma_d.tolist()
     assert d.name == "ur5_reach-Ru-2lvl" and scaling.derive_stack(st, 1).name == "ur5_reach-1lvl"

@@ -270,19 +270,35 @@ def test_noise_model_limits_and_mismatch_keys(tmp_path: Path) -> None:
 
 
 def test_orientation_task_starts_at_zero(tmp_path: Path) -> None:
-    """``map = "orientation"``: ``R_ref`` is the frame's orientation at μ_q0, so ``g(μ_q0) = 0``."""
+    """``map = "orientation"``: ``R_ref`` is the frame's orientation at μ_q0, so ``g(μ_q0) = 0``.
+
+    On panda_reach's tool level, and on a copy whose mean initial configuration differs (the reference moves
+    with it).
+    """
     from hccbench import registry
     from hccbench.robot import TaskMapSpec
 
-    src = (ROOT / "tasks" / "panda_reach.toml").read_text(encoding="utf-8")
-    src = re.sub(r"^damping = .*$", "", src, flags=re.MULTILINE)  # one entry per level: use the defaults
-    src += '\n[[task]]\nname = "tool"\nmap = "orientation"\nframe = "ee"\naxes = ["x", "y"]\n'
-    src += "goal = [0.1, 0.0]\nsigma_d = 1e-2\n"
-    stack = load_task_file(_write(tmp_path, src), check_floor=False)
     robot = registry.load("robots", "panda")()
-    tool = stack.tasks[-1]
-    assert tool.map.kind == "orientation" and tool.map.axes == (0, 1) and tool.dim == 2
-    R0 = robot.frame_rotation(robot.q_default, "ee")
-    np.testing.assert_allclose(tool.map.reference_rotation(), R0, rtol=0, atol=1e-15)
-    assert np.abs(robot.task_value(robot.q_default, tool.map)).max() < 1e-12
+    src = (ROOT / "tasks" / "panda_reach.toml").read_text(encoding="utf-8")
+    q1 = robot.q_default + 0.2
+    moved = re.sub(r"^q_mean = .*$", f"q_mean = {q1.tolist()}", src, count=1, flags=re.MULTILINE)
+    for text, q0 in ((src, robot.q_default), (moved, q1)):
+        stack = load_task_file(_write(tmp_path, text), check_floor=False)
+        tool = next(t for t in stack.tasks if t.map.kind == "orientation")
+        assert tool.map.axes == (0, 1) and tool.dim == 2
+        R0 = robot.frame_rotation(q0, "ee")
+        np.testing.assert_allclose(tool.map.reference_rotation(), R0, rtol=0, atol=1e-15)
+        assert np.abs(robot.task_value(q0, tool.map)).max() < 1e-12
     assert robot.task_value(robot.q_default, TaskMapSpec("orientation", "ee")).shape == (3,)
+
+
+def test_actuator_floor_is_checked_on_one_line(tmp_path: Path) -> None:
+    """An actuator-noise stack whose bound lies below ``J B W Bᵀ Jᵀ / Δt`` is rejected on one line."""
+    src = _edit(PAPER_SRC, 'mode = "intensity"', 'mode = "intensity"\nmodel = "actuator"')
+    ok = load_task_file(_write(tmp_path, src))  # (N·m)²·s: the paper's W as a torque noise is far above its floor
+    assert ok.noise_model == "actuator"
+    bad = _edit(src, "W = [0.03, 0.03, 0.03]", "W = [1e6, 1e6, 1e6]")
+    with pytest.raises(TaskFileError) as exc:
+        load_task_file(_write(tmp_path, bad))
+    msg = str(exc.value)
+    assert "\n" not in msg and "noise floor" in msg and "actuator noise" in msg and "task[" in msg, msg

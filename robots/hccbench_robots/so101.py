@@ -30,8 +30,9 @@ def make_so101() -> Robot:
         "SO-101 low-cost 6-DoF arm (5 arm joints + jaw, servo rotor inertia), example-robot-data",
         [],
         # shoulder lifted, elbow and wrist flexed: the gripper 0.26 m in front of the base at 0.14 m height,
-        # away from every joint limit and from the stretched arm (the URDF zero, near an EE singularity)
-        [0.0, -0.8, 0.6, 0.9, 0.0, 0.0],
+        # away from every joint limit and from the stretched arm (the URDF zero, near an EE singularity); the
+        # jaw half open (0.5 rad), 0.67 rad from its closed limit
+        [0.0, -0.8, 0.6, 0.9, 0.0, 0.5],
         {
             "ee": "gripper_frame_link",
             "wrist": "wrist_link",
