@@ -269,7 +269,7 @@ def _scaling() -> Suite:
     return scaling_suite()
 
 
-def _robustness() -> Suite:
+def robustness_suite() -> Suite:
     """One stack per built-in robot at 0, 5, 10 and 20 % link mass and inertia mismatch (docs/tasks.md).
 
     The controllers keep the nominal model; only the simulated plant changes (:mod:`hccbench.mismatch`), the same
@@ -307,7 +307,7 @@ SUITES: dict[str, Callable[[], Suite]] = {
     "paper": _paper,
     "all-robots": _all_robots,
     "scaling": _scaling,
-    "robustness": _robustness,
+    "robustness": robustness_suite,
     "smoke": _smoke,
 }
 
