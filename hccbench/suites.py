@@ -41,11 +41,13 @@ from __future__ import annotations
 import os
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
+from functools import partial
 from typing import Any
 
 from hccbench import registry
 from hccbench.errors import UnknownPluginError, UsageError
 from hccbench.labels import NOISE_FREE_LABEL, REFERENCE_CONTROLLER, cell_label
+from hccbench.mismatch import mismatched_stack
 from hccbench.overrides import check_used, declared_settings, parse_set
 from hccbench.taskfile import TaskStack, resolve_task
 
@@ -65,6 +67,7 @@ __all__ = [  # the labels are re-exported: studies build their cells with them
     "expand",
     "get_suite",
     "paper_suite",
+    "robustness_suite",
     "smoke_suite",
     "suite_names",
     "summary",
@@ -285,6 +288,28 @@ def all_robots_suite() -> Suite:
         "all-robots",
         "every built-in robot with its registered stacks: osc, hqp, hcc-fast (and hcc where torque limits are set)",
         tuple(entries),
+        ctrls,
+    )
+
+
+def robustness_suite() -> Suite:
+    """One stack per built-in robot at 0, 5, 10 and 20 % link mass and inertia mismatch (docs/tasks.md).
+
+    The controllers keep the nominal model; only the simulated plant changes (:mod:`hccbench.mismatch`), the same
+    for every controller of a comparison, with the same noise. Stacks at their own horizon, 200 runs, seed 0.
+    """
+    ctrls = (*DEFAULT_BASELINES, _c("hcc-fast", **SF_STATE))
+    stacks = ("dipc_paper", "panda_reach", "ur5_reach", "z1_reach", "so101_reach", "talos_upper_reach")
+    levels = (0.0, 0.05, 0.10, 0.20)  # fraction of every link's mass and rotational inertia
+    entries = tuple(
+        SuiteEntry(t, ctrls, samples=200, seeds=(0,), optional=True, transform=partial(mismatched_stack, fraction=f))
+        for t in stacks
+        for f in levels
+    )
+    return Suite(
+        "robustness",
+        "model mismatch: one stack per robot, link masses and inertias off by 0/5/10/20 %: osc, hqp, hcc-fast",
+        entries,
         ctrls,
     )
 
