@@ -25,6 +25,7 @@ from typing import Any, ClassVar, Literal
 import numpy as np
 import scipy.sparse as sp
 
+from hccbench import registry
 from hccbench.errors import UsageError
 
 ConeKind = Literal["zero", "nonneg", "soc", "psd"]
@@ -48,6 +49,13 @@ STATUSES: tuple[str, ...] = (
     NUMERICAL_ERROR,
 )
 ACCURACY_LEVELS: tuple[str, ...] = ("low", "default", "high")
+# Problem kinds the HCC formulations label their conic programs with (ConicProblem.kind).
+HISTORY = "history"  # a history-formulation level SDP without preserved levels (level 1, cs-weighted)
+HISTORY_PRESERVE = "history-preserve"  # a history level SDP that re-imposes higher levels' bounds (docs/method.md 3.5)
+PER_STAGE = "per-stage"  # a per-stage covariance SDP (docs/method.md 11): many small dense cones
+PROBLEM_KINDS: tuple[str, ...] = ("", HISTORY, HISTORY_PRESERVE, PER_STAGE)
+# Statuses after which another attempt of the retry ladder may help (a point that is not acceptable, or none).
+RETRYABLE: tuple[str, ...] = ("inaccurate", "iteration_limit", "numerical_error")
 
 
 @dataclass(frozen=True)
@@ -81,6 +89,8 @@ class ConicProblem:
         offset: Constant added to the objective.
         var_map: Named slices of ``x`` (e.g. ``{"L": slice(0, 4185)}``).
         name: Label for logs and failure reports.
+        kind: What sort of problem it is (:data:`PROBLEM_KINDS`), so that a back-end can choose its first-attempt
+            settings and retry ladder for it (``SDPSolver.first_settings``, ``SDPSolver.retry_ladder``).
     """
 
     c: np.ndarray
@@ -91,6 +101,7 @@ class ConicProblem:
     offset: float = 0.0
     var_map: dict[str, slice] = field(default_factory=dict)
     name: str = ""
+    kind: str = ""
 
     def __post_init__(self) -> None:
         self.A = sp.csc_matrix(self.A)
@@ -218,12 +229,7 @@ class Verification:
 
     def feasible(self, tol: float = 1e-6) -> bool:
         """Whether all residuals are within ``tol`` (absolute, cone-scaled)."""
-        return (
-            self.eq_residual <= tol
-            and self.nonneg_min >= -tol
-            and self.soc_min >= -tol
-            and self.psd_min_eig >= -tol
-        )
+        return self.eq_residual <= tol and self.nonneg_min >= -tol and self.soc_min >= -tol and self.psd_min_eig >= -tol
 
     def as_dict(self) -> dict[str, float]:
         """JSON-ready summary."""
@@ -278,6 +284,7 @@ class SDPResult:
         backend: Back-end spec (e.g. ``"cvxpy:SCS"``).
         message: Extra information (error text).
         verification: Filled by :func:`solve_and_verify`.
+        attempts: Every attempt of the retry ladder (settings, status, iterations, times), JSON-ready.
     """
 
     status: str
@@ -291,6 +298,7 @@ class SDPResult:
     backend: str = ""
     message: str = ""
     verification: Verification | None = None
+    attempts: list[dict[str, Any]] = field(default_factory=list)
 
     def info(self) -> dict[str, Any]:
         """JSON-ready summary (no arrays)."""
@@ -324,6 +332,12 @@ class SDPSolver(abc.ABC):
         verify_tol: Accuracy level -> tolerance of the independent check in :func:`solve_and_verify`
             (× data scale): 10 × the feasibility tolerance the level asks of the solver, never below
             1e-6; a first-order back-end overrides it (SCS: 1e-3 / 1e-5 / 1e-6).
+        first_settings: Problem kind (:data:`PROBLEM_KINDS`) -> native settings of the first attempt (the
+            back-end's knowledge of what the HCC problems need; explicit settings of the instance win).
+
+    Back-end knowledge lives in the back-end: its first-attempt settings per problem kind, its retry ladder
+    (:meth:`retry_ladder`), and its status map. :func:`solve_and_verify` walks the ladder with one acceptance
+    rule (:func:`acceptable`).
     """
 
     name: ClassVar[str] = ""
@@ -334,6 +348,7 @@ class SDPSolver(abc.ABC):
     supports_warm_start: ClassVar[bool] = False
     status_map: ClassVar[dict[str, str]] = {}
     verify_tol: ClassVar[dict[str, float]] = {"low": 1e-4, "default": 1e-6, "high": 1e-6}
+    first_settings: ClassVar[dict[str, dict[str, Any]]] = {}
 
     def __init__(self, option: str | None = None, **settings: Any):
         """Args: option: the part after ``:`` in a spec such as ``cvxpy:SCS``; settings: native overrides."""
@@ -344,6 +359,25 @@ class SDPSolver(abc.ABC):
     def spec(self) -> str:
         """The spec string of this instance (``name`` or ``name:option``)."""
         return f"{self.name}:{self.option}" if self.option else self.name
+
+    def with_settings(self, **extra: Any) -> SDPSolver:
+        """The same back-end with ``extra`` native settings added (the instance's explicit settings win)."""
+        if not extra or all(k in self.settings for k in extra):
+            return self
+        return type(self)(self.option, **{**extra, **self.settings})
+
+    def for_problem(self, problem: ConicProblem) -> SDPSolver:
+        """The back-end with its first-attempt settings for the problem's kind (:attr:`first_settings`)."""
+        return self.with_settings(**self.first_settings.get(problem.kind, {}))
+
+    def retry_ladder(self, problem: ConicProblem) -> list[tuple[str, dict[str, Any]]]:
+        """Setting changes tried, in order, after an attempt that is not acceptable: ``[(label, settings), …]``.
+
+        Each entry's settings are added to this instance's (a setting the caller chose is never overridden).
+        Default: none.
+        """
+        del problem
+        return []
 
     @classmethod
     def availability(cls) -> tuple[bool, str]:
@@ -378,34 +412,33 @@ def make_solver(spec: str, **settings: Any) -> SDPSolver:
     Raises:
         UnknownPluginError: Unknown back-end name.
     """
-    from hccbench import registry
-
     name, _, option = spec.partition(":")
     cls = registry.load("solvers", name)
     return cls(option or None, **settings)
 
 
-def solve_and_verify(
+def acceptable(res: SDPResult, problem: ConicProblem, tol: float | None) -> bool:
+    """The one acceptance rule of a back-end result.
+
+    A verified optimum, or (``tol`` given) a point whose cone residuals are within ``tol`` times the data scale
+    (an ``inaccurate`` point the caller's own exact checks may still accept).
+    """
+    if res.status == OPTIMAL:
+        return True
+    if tol is None or res.x is None or res.verification is None:
+        return False
+    return res.verification.feasible(tol * max(1.0, float(np.abs(problem.b).max(initial=0.0))))
+
+
+def _attempt(
     solver: SDPSolver,
     problem: ConicProblem,
-    accuracy: str = "default",
-    time_limit: float | None = None,
-    warm_start: dict[str, np.ndarray] | None = None,
-    tol: float | None = None,
+    accuracy: str,
+    time_limit: float | None,
+    warm_start: dict[str, np.ndarray] | None,
+    tol: float,
 ) -> SDPResult:
-    """Solve, catch any back-end exception as ``numerical_error``, and verify the returned point.
-
-    An "optimal" status whose point fails the independent check (``tol``, scaled by the data) is
-    downgraded to ``inaccurate``; the verification is attached either way. ``tol=None`` takes the
-    back-end's ``verify_tol[accuracy]`` (1e-6 at the default level for interior-point back-ends).
-
-    Raises:
-        UsageError: ``accuracy`` is not one of :data:`ACCURACY_LEVELS` (a user error, not a solver status).
-    """
-    if accuracy not in ACCURACY_LEVELS:
-        raise UsageError(f"accuracy '{accuracy}' is not one of {', '.join(ACCURACY_LEVELS)}")
-    if tol is None:
-        tol = float(solver.verify_tol.get(accuracy, 1e-6))
+    """One solve, any back-end exception caught as ``numerical_error``, the returned point verified."""
     t0 = time.perf_counter()
     try:
         res = solver.solve(problem, accuracy=accuracy, time_limit=time_limit, warm_start=warm_start)
@@ -425,3 +458,63 @@ def solve_and_verify(
             res.status = INACCURATE
             res.message = (res.message + " " if res.message else "") + "independent check failed"
     return res
+
+
+_RANK = {OPTIMAL: 0, INFEASIBLE: 0, UNBOUNDED: 0, INACCURATE: 1, TIME_LIMIT: 2, ITERATION_LIMIT: 2, NUMERICAL_ERROR: 3}
+
+
+def solve_and_verify(
+    solver: SDPSolver,
+    problem: ConicProblem,
+    accuracy: str = "default",
+    time_limit: float | None = None,
+    warm_start: dict[str, np.ndarray] | None = None,
+    tol: float | None = None,
+    accept_tol: float | None = None,
+) -> SDPResult:
+    """Solve with the back-end's first-attempt settings, walk its retry ladder until the result is acceptable.
+
+    The first attempt uses :meth:`SDPSolver.for_problem`; while the result is not :func:`acceptable` (with
+    ``accept_tol``) and its status is one of :data:`RETRYABLE`, the next step of :meth:`SDPSolver.retry_ladder`
+    is tried (each gets the time that is left; the best result by status is returned, with iterations and
+    times summed over the attempts and the message recording the ladder). Any back-end exception becomes
+    ``numerical_error``. Every returned point is verified: an "optimal" status whose point fails the
+    independent check (``tol``, scaled by the data) is downgraded to ``inaccurate``; ``tol=None`` takes the
+    back-end's ``verify_tol[accuracy]`` (1e-6 at the default level for interior-point back-ends).
+
+    Raises:
+        UsageError: ``accuracy`` is not one of :data:`ACCURACY_LEVELS` (a user error, not a solver status).
+    """
+    if accuracy not in ACCURACY_LEVELS:
+        raise UsageError(f"accuracy '{accuracy}' is not one of {', '.join(ACCURACY_LEVELS)}")
+    if tol is None:
+        tol = float(solver.verify_tol.get(accuracy, 1e-6))
+    t_start = time.perf_counter()
+    first_extra = solver.first_settings.get(problem.kind, {})
+    first = solver.with_settings(**first_extra)
+    steps: list[tuple[str, SDPSolver]] = [("defaults", first)]  # a ladder step may override the first attempt's
+    steps += [(lab, solver.with_settings(**{**first_extra, **ex})) for lab, ex in first.retry_ladder(problem)]
+    best: SDPResult | None = None
+    log: list[str] = []
+    attempts: list[dict[str, Any]] = []
+    iters, setup, solve = 0, 0.0, 0.0
+    for k, (label, s) in enumerate(steps):
+        left = time_limit if time_limit is None or k == 0 else time_limit - (time.perf_counter() - t_start)
+        if left is not None and left <= 0:
+            log.append("time limit reached, ladder stopped")
+            break
+        res = _attempt(s, problem, accuracy, left, warm_start if k == 0 else None, tol)
+        attempts.append({"settings": {k2: v for k2, v in s.settings.items()}, **res.info()})
+        log.append(f"{res.native_status or res.status} [{label}]")
+        iters, setup, solve = iters + res.iterations, setup + res.setup_time, solve + res.solve_time
+        if best is None or _RANK[res.status] < _RANK[best.status]:
+            best = res
+        if acceptable(res, problem, accept_tol) or res.status not in RETRYABLE:
+            best = res if acceptable(res, problem, accept_tol) else best
+            break
+    assert best is not None
+    if len(attempts) > 1:
+        best.iterations, best.setup_time, best.solve_time = iters, setup, solve
+        best.message = "retry ladder: " + " -> ".join(log)
+    best.attempts = attempts
+    return best

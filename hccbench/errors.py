@@ -66,32 +66,9 @@ class PluginLoadError(HccbenchError):
         super().__init__(f"{kind[:-1]} '{name}' (from {distribution}) failed to load: {reason}")
 
 
-class PluginUnusableError(HccbenchError):
-    """A plugin that loads but cannot run here (missing module, missing licence)."""
-
-
 class TaskFileError(UsageError):
     """A malformed task file: names the file, the key and what was expected."""
 
     def __init__(self, path: str, key: str, problem: str):
         self.path, self.key, self.problem = path, key, problem
         super().__init__(f"{path}: key '{key}': {problem}")
-
-
-class InfeasibleTaskError(HccbenchError):
-    """A task stack that cannot be met (e.g. a terminal bound below the last-step noise floor)."""
-
-
-class SDPSolveError(HccbenchError):
-    """An SDP that a back-end failed to solve; keeps the problem for post-mortem.
-
-    Attributes:
-        status: Project-wide status string.
-        backend: Back-end name.
-        problem: The conic problem (may be None).
-    """
-
-    def __init__(self, status: str, backend: str, message: str = "", problem: object | None = None):
-        self.status, self.backend, self.problem = status, backend, problem
-        detail = f": {message}" if message else ""
-        super().__init__(f"SDP back-end '{backend}' returned status '{status}'{detail}")

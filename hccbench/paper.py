@@ -35,6 +35,7 @@ import numpy as np
 
 from hccbench import provenance
 from hccbench.errors import HccbenchError, UsageError
+from hccbench.hcc.report import SolveReport
 
 if TYPE_CHECKING:
     from hccbench.results import ControllerRun
@@ -218,56 +219,46 @@ def _value(metrics: Mapping[str, Any], key: str) -> tuple[float | None, list[flo
 
 
 def sdp_task_info(run: ControllerRun | None) -> list[dict[str, Any]]:
-    """Per-task SDP diagnostics of an HCC run, priority order, in one normalised form.
+    """Per-task SDP diagnostics of an HCC run, priority order, from its typed solve report.
 
-    Reads ``run.info["tasks"]`` as written by :func:`hccbench.hcc.sdp.solve_stack` (``hcc``: a dict by task
-    name with ``setup_time``, ``solve_time``, ``wall_time``, ``iterations``, ``cg_rounds``, ``sizes``) or by
-    ``hcc-sf`` (a list with ``build_time``, ``solver_setup_time``, ``solve_time``, ``time``, ...).
+    Reads ``run.info`` as a :class:`hccbench.hcc.report.SolveReport` (one schema for every HCC formulation).
 
     Returns:
         Dicts with ``name``, ``status``, ``objective``, ``setup_time`` (back-end setup, s), ``solve_time``
         (back-end solve, s), ``wall_time`` (the task's whole solve incl. assembly, s), ``build_time``
-        (assembly, s, when reported), ``iterations``, ``cg_rounds``, ``n_vars``, ``n_rows``,
-        ``largest_psd``, ``n_psd``.
+        (assembly, s), ``iterations``, ``cg_rounds``, ``n_vars``, ``n_rows``, ``largest_psd``, ``n_psd``.
     """
-    if run is None or not isinstance(run.info, dict):
-        return []
-    tasks = run.info.get("tasks")
-    if isinstance(tasks, dict):
-        items = [dict(d, name=k) for k, d in tasks.items() if isinstance(d, dict)]
-    elif isinstance(tasks, list):
-        items = [dict(d) for d in tasks if isinstance(d, dict)]
-    else:
+    rep = SolveReport.from_json(run.info) if run is not None and isinstance(run.info, dict) else None
+    if rep is None:
         return []
     out = []
-    for d in items:
-        sizes = d.get("sizes") if isinstance(d.get("sizes"), dict) else {}
+    for lv in rep.levels:
+        d = lv.details
         rounds = d.get("cg_rounds")
         if rounds is None and isinstance(d.get("chance_rounds"), list):
             rounds = len(d["chance_rounds"]) or None
-        setup, solve = d.get("setup_time", d.get("solver_setup_time")), d.get("solve_time")
-        wall = d.get("wall_time", d.get("time"))
+        setup, solve, wall = lv.setup_time, lv.solve_time, lv.wall_time
         # Clarabel's own solve_time includes its setup; detected from the data: setup + solve > task wall time
-        incl = None not in (setup, solve, wall) and float(setup) + float(solve) > 1.001 * float(wall) + 1e-3
+        incl = wall > 0 and setup + solve > 1.001 * wall + 1e-3
         sol = d.get("solver") if isinstance(d.get("solver"), dict) else {}
-        note = sol.get("message") or d.get("message") or ""
+        note = sol.get("message") or lv.message or ""
         out.append(
             {
                 "solver_message": str(note),
                 "solve_includes_setup": bool(incl),
-                "name": str(d.get("name", "?")),
-                "status": str(d.get("status", d.get("solver_status", ""))),
-                "objective": d.get("objective"),
-                "setup_time": d.get("setup_time", d.get("solver_setup_time")),
-                "solve_time": d.get("solve_time"),
-                "wall_time": d.get("wall_time", d.get("time")),
-                "build_time": d.get("build_time"),
-                "iterations": d.get("iterations"),
+                "name": lv.name,
+                "status": lv.solver_status or lv.status,
+                "objective": lv.objective,
+                "setup_time": setup,
+                "solve_time": solve,
+                "wall_time": wall,
+                "build_time": lv.build_time,
+                "iterations": lv.iterations,
                 "cg_rounds": rounds,
-                "n_vars": sizes.get("n_vars"),
-                "n_rows": sizes.get("n_rows"),
-                "largest_psd": sizes.get("largest_psd"),
-                "n_psd": sizes.get("n_psd"),
+                "n_vars": lv.sizes.get("n_vars"),
+                "n_rows": lv.sizes.get("n_rows"),
+                "largest_psd": lv.sizes.get("largest_psd"),
+                "n_psd": lv.sizes.get("n_psd"),
             }
         )
     return out
@@ -425,27 +416,26 @@ def per_step_reading(stack: TaskStack, solver: str | None = "clarabel", attempt:
     """Erratum E12 made concrete: the paper scenario under the per-step noise reading (``C = [I; 0]``).
 
     Computes, for both readings, the last-step noise floor ``J_i(q^d_N) W J_i(q^d_N)ᵀ · s`` (``s = Δt`` or 1)
-    of every task's terminal covariance against ``Σ^d`` (:func:`hccbench.taskfile.noise_floors`), the task
-    loader's verdict (:func:`hccbench.taskfile.check_noise_floors`) and, if ``attempt``, the status of the
+    of every task's terminal covariance against ``Σ^d`` (:func:`hccbench.scenario.noise_floors`), the scenario
+    check's verdict (:func:`hccbench.scenario.check_noise_floors`) and, if ``attempt``, the status of the
     ``hcc`` solve on the per-step stack (``hccbench.evaluate.prepare``).
     """
-    from hccbench.scenario import build_scenario
-    from hccbench.taskfile import check_noise_floors, noise_floors
+    from hccbench.scenario import build_scenario, check_noise_floors, noise_floors
 
     out: dict[str, Any] = {"per_step_variance": (np.diag(stack.W) * stack.dt).tolist(), "readings": {}}
     robot = None
     for mode in ("intensity", "per-step"):
         st = stack.with_overrides(noise_mode=mode)
-        sc = build_scenario(st, robot=robot)
+        sc = build_scenario(st, robot=robot, check_floor=False)
         robot = sc.robot
-        floors = noise_floors(st, robot)
+        floors = noise_floors(sc)
         rows = []
         for t, f in zip(st.tasks, floors, strict=True):
             gap = float(np.linalg.eigvalsh(np.asarray(t.sigma_d) - f).min())
             rows.append({"task": t.name, "floor_diag": np.diag(f).tolist(),
                          "sigma_d_diag": np.diag(t.sigma_d).tolist(), "min_eig_sigma_d_minus_floor": gap})
         try:
-            check_noise_floors(st, robot)
+            check_noise_floors(sc)
             verdict = "accepted"
         except HccbenchError as exc:
             verdict = str(exc).splitlines()[0]

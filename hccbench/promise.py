@@ -17,7 +17,7 @@ Per scenario, variant and task:
 * the hierarchy-violation fraction ``HV_frac`` (docs/method.md 7) against plain ``hcc``'s (the paper's, same horizon);
 * the preparation (solve) time and the extra time over the variant's base formulation.
 
-The iteration of ``hcc-iter`` uses its own noise bank (:data:`hccbench.hcc.iterative.ITERATION_SEED`), never an
+The iteration of ``hcc-iter`` uses its own noise bank (:data:`hccbench.iteration.ITERATION_SEED`), never an
 evaluation bank. The history formulation (``hcc``) runs at ``N = 10`` on the arm stacks (its O(N²) SDP at the
 stacks' ``N = 30`` takes minutes per solve and is infeasible or diverges there, see the README); every other
 variant runs at the stack's own horizon too.
@@ -234,7 +234,7 @@ def linear_task_states(sc: Scenario, X_lin: np.ndarray, X: np.ndarray) -> list[n
     enter the "linear" column (measured: 3.5x the bound on the Panda's end effector, whose joint spread the
     linear optimum leaves large in directions the linearised output does not see).
     """
-    from hccbench.hcc.lifting import task_output_maps
+    from hccbench.hcc.build import task_output_maps
 
     out = []
     for tk in sc.stack.tasks:
@@ -244,7 +244,7 @@ def linear_task_states(sc: Scenario, X_lin: np.ndarray, X: np.ndarray) -> list[n
 
 
 def policy_linearisation(policy: BatchPolicy) -> tuple[np.ndarray, np.ndarray]:
-    """The linearisation trajectory a policy was built on (``HCCPolicy.model`` or ``X_ref/U_ref``)."""
+    """The linearisation trajectory a policy was built on (``HistoryPolicy.model`` or ``X_ref/U_ref``)."""
     model = getattr(policy, "model", None)
     if model is not None and hasattr(model, "x_ref"):
         return np.asarray(model.x_ref), np.asarray(model.u_ref)
@@ -268,7 +268,7 @@ def prepare_variant(sc: Scenario, v: Variant, memo: dict[str, Any]) -> tuple[Pol
     solver = make_solver("clarabel")
     t0 = time.perf_counter()
     if v.controller == "hcc":
-        from hccbench.hcc import iterative as it
+        from hccbench import iteration as it
 
         s = it.IterSettings(
             base="hcc", execution=v.settings["execution"], null_level=0.0, terminal_chance="stack"
@@ -333,7 +333,8 @@ def run_cell(
         "prepare_time": prep,
     }
     info = pol.info or {}
-    if v.controller == "hcc-iter":
+    if v.controller == "hcc-iter":  # the iteration's diagnostics (hccbench.controllers.hcc_iter)
+        info = pol.report.details.get("iteration", {}) if pol.report is not None else {}
         out["iterations"] = info.get("iterations")
         out["chosen"] = info.get("chosen")
         out["stop"] = info.get("stop")

@@ -52,6 +52,7 @@ from typing import Any
 import numpy as np
 from scipy import stats
 
+from hccbench.hcc.report import SolveReport
 from hccbench.taskfile import TaskStack
 
 # robot -> (base stack, stack whose per-level Ru the arms take, or None)
@@ -294,25 +295,16 @@ def fit_loglog(
 # ============================================================================================ running
 def _sizes_and_times(controller: str, info: dict[str, Any]) -> dict[str, Any]:
     """Sizes (each the largest over the levels' SDPs) and the summed setup/solve times from a controller's info."""
-    tasks = info.get("tasks") or {}
-    items = list(tasks.values()) if isinstance(tasks, dict) else list(tasks)
-    sizes = [t.get("sizes") for t in items if isinstance(t, dict) and t.get("sizes")]
-    out: dict[str, Any] = {"levels_solved": len(items)}
+    rep = SolveReport.from_json(info)
+    levels = rep.levels if rep is not None else []
+    out: dict[str, Any] = {"levels_solved": len(levels)}
     for k in ("n_vars", "n_rows", "largest_psd", "n_psd", "n_soc"):  # the largest over the levels
-        vals = [int(s_[k]) for s_ in sizes if s_.get(k) is not None]
+        vals = [int(lv.sizes[k]) for lv in levels if lv.sizes.get(k) is not None]
         if vals:
             out[k] = max(vals)
-    setup = solve = 0.0
-    for t in items:
-        if not isinstance(t, dict):
-            continue
-        if controller == "hcc":
-            solve += float(t.get("solve_time", 0.0))
-            setup += max(float(t.get("wall_time", 0.0)) - float(t.get("solve_time", 0.0)), 0.0)
-        else:
-            solve += float(t.get("solve_time", 0.0))
-            setup += float(t.get("build_time", 0.0)) + float(t.get("solver_setup_time", 0.0))
-    out["setup_time"], out["solve_time"] = setup, solve
+    out["setup_time"] = rep.setup_time if rep is not None else 0.0  # assembly + back-end set-up
+    out["solve_time"] = rep.solve_time if rep is not None else 0.0
+    del controller  # one schema for every formulation
     return out
 
 

@@ -8,14 +8,18 @@ simulator runs ``sim_plant``, which differs from it when the stack states a mode
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
 
 from hccbench import registry
+from hccbench.errors import TaskFileError
+from hccbench.hcc import build
 from hccbench.mismatch import simulation_plant
+from hccbench.reference import OSCPolicy, reference_rollout
 from hccbench.robot import Robot
-from hccbench.sim import NoiseBank, Plant, Rollouts, initial_states, psd_factor, rollout
+from hccbench.sim import NoiseBank, Plant, initial_states, psd_factor
 from hccbench.splines import CubicReference
 from hccbench.taskfile import TaskStack
 
@@ -85,23 +89,65 @@ class Scenario:
 
     def terminal_targets(self) -> list[np.ndarray]:
         """HCC terminal mean targets μ^d_{i,N}: the reference's terminal task positions or the goals."""
-        if self.stack.hcc.get("target", "reference") == "goal":
-            return [t.goal.copy() for t in self.stack.tasks]
-        n = self.robot.n
-        specs = [t.map for t in self.stack.tasks]
-        xN = self.X_ref[-1]
-        return [g for g, _, _ in self.robot.task_quantities(xN[:n], xN[n:], specs)]
+        return build.terminal_targets(self)
 
 
-def build_scenario(stack: TaskStack, robot: Robot | None = None) -> Scenario:
+def noise_floors(sc: Scenario) -> list[np.ndarray]:
+    """Last-step noise floor of every task's terminal position covariance at the terminal reference.
+
+    The noise of the last interval enters ``x_N`` after the last control, so no policy can remove it
+    (:func:`hccbench.hcc.build.terminal_noise_floors`; with position noise ``J_i W J_iᵀ · Δt`` or ``· 1``).
+
+    Returns:
+        One (n_i x n_i) floor per task.
+    """
+    return build.terminal_noise_floors(sc)
+
+
+def floor_ratios(sc: Scenario) -> list[float]:
+    """Per task, how far the bound lies above its last-step floor: the largest ``r`` with ``Σ^d ⪰ r · floor``.
+
+    ``r = 1 / λ_max(L⁻¹ F L⁻ᵀ)`` with ``Σ^d = L Lᵀ`` and ``F`` the floor (:func:`noise_floors`); ``inf`` when the
+    floor is zero. The built-in stacks keep ``r ≥ 1.5`` (issue 12): a bound at the floor leaves a controller
+    nothing to do but cancel the last interval's noise, which none can.
+    """
+    out = []
+    for t, floor in zip(sc.stack.tasks, noise_floors(sc), strict=True):
+        Li = np.linalg.inv(np.linalg.cholesky(t.sigma_d))
+        top = float(np.linalg.eigvalsh(Li @ floor @ Li.T).max())
+        out.append(math.inf if top <= 0.0 else 1.0 / top)
+    return out
+
+
+def check_noise_floors(sc: Scenario) -> None:
+    """Raise a one-line :class:`TaskFileError` if a terminal bound ``Σ^d`` lies below its noise floor."""
+    stack = sc.stack
+    for i, (t, floor) in enumerate(zip(stack.tasks, noise_floors(sc), strict=True)):
+        gap = np.linalg.eigvalsh(t.sigma_d - floor).min()
+        if gap < 0:
+            dt_factor = " Δt" if stack.noise_mode == "intensity" else ""
+            form = f"J W Jᵀ{dt_factor}" if stack.noise_model == "position" else "J B W Bᵀ Jᵀ / Δt, actuator noise"
+            raise TaskFileError(
+                stack.path,
+                f"task[{i}].sigma_d",
+                f"bound {np.diag(t.sigma_d).round(6).tolist()} lies below the last-step noise floor "
+                f"{np.diag(floor).round(6).tolist()} ({form} at the terminal reference; smallest eigenvalue of "
+                f"Σ^d − floor {gap:.3g}): infeasible for every controller; raise sigma_d or lower noise.W",
+            )
+
+
+def build_scenario(stack: TaskStack, robot: Robot | None = None, check_floor: bool = True) -> Scenario:
     """Load the robot, build the plant and splines, and roll out the noise-free OSC reference.
 
     Args:
         stack: Validated task stack.
         robot: Robot instance (default: loaded from the registry by ``stack.robot``).
-    """
-    from hccbench.controllers.osc import OSC
+        check_floor: Check every terminal bound against its last-step noise floor at the reference
+            (:func:`check_noise_floors`; the one place it is checked, with the one reference rollout).
 
+    Raises:
+        TaskFileError: A terminal bound below its noise floor (with ``check_floor``).
+    """
     robot = robot if robot is not None else registry.load("robots", stack.robot)()
     plant = Plant(robot, stack.dt, stack.substeps, stack.W, stack.noise_mode, stack.noise_model)
     q_mean = robot.q_default.copy() if stack.q_mean is None else stack.q_mean.copy()
@@ -111,8 +157,9 @@ def build_scenario(stack: TaskStack, robot: Robot | None = None) -> Scenario:
     refs = [CubicReference(robot.task_value(q_mean, t.map), t.goal.copy(), T) for t in stack.tasks]
     sim_plant = simulation_plant(plant, stack.mismatch)
     sc = Scenario(stack, robot, plant, q_mean, torque_limit, refs, np.empty(0), np.empty(0), sim_plant)
-    osc = OSC().make_policy(sc)
-    ro: Rollouts = rollout(plant, osc, sc.x0_mean[None, :], None, stack.horizon, torque_limit)
-    sc.X_ref = ro.X[0]
-    sc.U_ref = ro.U[0]
+    osc = OSCPolicy(robot, [t.map for t in stack.tasks], refs, stack.dt, stack.kp, stack.kd, stack.damping,
+                    stack.posture_damping)  # fmt: skip
+    sc.X_ref, sc.U_ref = reference_rollout(plant, osc, sc.x0_mean, stack.horizon, torque_limit)
+    if check_floor:
+        check_noise_floors(sc)
     return sc

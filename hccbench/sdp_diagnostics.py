@@ -1,7 +1,8 @@
 """Per-level solver diagnostics of a cell, read from its stored ``info`` through ONE adapter.
 
-HCC formulations solve one problem per priority level and write what happened into ``Policy.info``. Until
-those dicts become one typed level report (issue 16 item 2), their schemas differ: ``hcc`` and
+HCC formulations solve one problem per priority level and write what happened into ``Policy.info``: one typed
+solve report (:class:`hccbench.hcc.report.SolveReport`, ``info["schema"]``), read by :func:`_typed_levels`.
+Stores written before it hold the older per-formulation schemas, still read here: ``hcc`` and
 ``cs-weighted`` keep ``info["tasks"]`` as a dict by task name with ``status``, ``setup_time`` and a ``solver``
 dict of residual checks; ``hcc-sf`` and ``hcc-fast`` keep a list with ``name``, ``solver_status``,
 ``solver_setup_time``, ``verification`` and, for the Riccati dual method, ``dual_gap``; ``hcc-iter`` keeps
@@ -22,6 +23,8 @@ import math
 from collections.abc import Mapping, Sequence
 from dataclasses import asdict, dataclass
 from typing import Any
+
+from hccbench.hcc.report import LevelReport, SolveReport
 
 OK_STATUSES = frozenset({"ok", "optimal", "solved"})
 FLAT_PREFIX = "sdp"
@@ -100,6 +103,27 @@ def _level(name: str, d: Mapping[str, Any]) -> LevelDiagnostics:
     return lev if lev.ok else LevelDiagnostics(**{**asdict(lev), "objective": None})
 
 
+def _typed_level(lv: LevelReport) -> LevelDiagnostics:
+    c, k = lv.certificates, lv.checks
+    return LevelDiagnostics(
+        task=lv.name,
+        status=lv.status,
+        method=lv.method if lv.method not in ("", "sdp") else (lv.backend or lv.method),
+        iterations=lv.iterations,
+        setup_time=lv.setup_time,
+        solve_time=lv.solve_time,
+        objective=_num(lv.objective) if lv.status == "ok" else None,
+        eq_residual=_num(c.get("eq_residual")),
+        psd_min_eig=_num(c.get("psd_min_eig")),
+        soc_min=_num(c.get("soc_min")),
+        nonneg_min=_num(c.get("nonneg_min")),
+        dual_gap=_num(c.get("dual_gap")),
+        accepted=_bool(k.get("accepted")),
+        constraints_met=_bool(k.get("constraints_met")),
+        message=lv.message,
+    )
+
+
 def level_diagnostics(info: Mapping[str, Any] | None, order: Sequence[str] = ()) -> list[LevelDiagnostics]:
     """Per-level diagnostics of a cell's stored ``info`` ([] for controllers without levels).
 
@@ -110,6 +134,9 @@ def level_diagnostics(info: Mapping[str, Any] | None, order: Sequence[str] = ())
     """
     if not isinstance(info, Mapping):
         return []
+    rep = SolveReport.from_json(dict(info)) if "schema" in info else None
+    if rep is not None:  # the typed solve report (levels already in priority order)
+        return [_typed_level(lv) for lv in rep.levels]
     if isinstance(info.get("base_info"), Mapping):  # hcc-iter: the chosen iterate's base formulation
         return level_diagnostics(info["base_info"], order)
     tasks = info.get("tasks")

@@ -13,7 +13,7 @@ from __future__ import annotations
 import math
 import re
 import tomllib
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -21,9 +21,10 @@ from typing import Any
 import numpy as np
 
 from hccbench.errors import TaskFileError
+from hccbench.hcc import config as hcc_config
+from hccbench.hcc.config import HCCConfig
 from hccbench.mismatch import Mismatch
 from hccbench.robot import TaskMapSpec
-from hccbench.sim import last_step_floor
 
 # section -> key -> (required, kind, one-line meaning). ``kind`` is used in messages and in docs/tasks.md.
 SCHEMA: dict[str, dict[str, tuple[bool, str, str]]] = {
@@ -85,23 +86,7 @@ SCHEMA: dict[str, dict[str, tuple[bool, str, str]]] = {
         "damping": (False, "list of m numbers >= 0", "HQP level damping λ_k on ‖q̈ − q̈*_{k−1}‖ (default 0: strict)"),
         "null_damping": (False, "number >= 0", "K_v of the final null-space level q̈ = −K_v q̇ (1/s, default 0)"),
     },
-    "hcc": {
-        "prestabilize": (False, "boolean", "TV-LQR pre-stabilisation (default true)"),
-        "margin": (False, "number in (0, 1]", "own terminal bound factor when preserving (default 0.95)"),
-        "preserve": (False, "boolean", "re-impose higher-priority constraints (default true)"),
-        "hierarchy": (
-            False,
-            "\"auto\", \"noise\" or \"state\"",
-            "higher-priority policies fixed as noise or state feedback (auto: hcc noise, hcc-sf state)",
-        ),
-        "chance": (False, "\"lmax\", \"trace\" or \"off\"", "chance-constraint form (default lmax, S-13)"),
-        "chance_state": (
-            False, "\"full\" or \"position\"", "chance constraint on full task state or positions"
-        ),
-        "terminal_chance": (False, "boolean", "also impose the chance constraint at τ = N (default false)"),
-        "execution": (False, "\"reconstruction\" or \"markov\"", "how `hcc` runs on the plant (section 5)"),
-        "target": (False, "\"reference\" or \"goal\"", "terminal mean target: noise-free OSC or the goal"),
-    },
+    "hcc": hcc_config.schema(),
     "task": {
         "name": (True, "string", "task name (unique in the stack)"),
         "map": (True, "\"frame\", \"joint\", \"com\" or \"orientation\"", "kind of task map g_i"),
@@ -130,24 +115,8 @@ SCHEMA: dict[str, dict[str, tuple[bool, str, str]]] = {
     },
 }
 
-HCC_DEFAULTS: dict[str, Any] = {
-    "prestabilize": True,
-    "margin": 0.95,
-    "preserve": True,
-    "hierarchy": "auto",
-    "chance": "lmax",
-    "chance_state": "full",
-    "terminal_chance": False,
-    "execution": "reconstruction",
-    "target": "reference",
-}
 _CHOICES: dict[tuple[str, str], tuple[str, ...]] = {
     ("noise", "mode"): ("intensity", "per-step"),
-    ("hcc", "hierarchy"): ("auto", "noise", "state"),
-    ("hcc", "chance"): ("lmax", "trace", "off"),
-    ("hcc", "chance_state"): ("full", "position"),
-    ("hcc", "execution"): ("reconstruction", "markov"),
-    ("hcc", "target"): ("reference", "goal"),
     ("noise", "model"): ("position", "actuator"),
     ("task", "map"): ("frame", "joint", "com", "orientation"),
 }
@@ -212,15 +181,18 @@ class TaskStack:
     posture_damping: float = 0.0
     hqp_damping: tuple[float, ...] | None = None  # None: the strict HQP (no damping)
     hqp_null_damping: float = 0.0
-    hcc: dict[str, Any] = field(default_factory=lambda: dict(HCC_DEFAULTS))
+    hcc: HCCConfig = field(default_factory=HCCConfig)
     noise_model: str = "position"  # "position" (S-1) or "actuator" (hccbench.sim)
     joint_eta: float = 0.95  # HCC chance level of the joint position limits (when joint_limits)
     mismatch: Mismatch | None = None  # the simulated plant's mismatch (None: the nominal plant)
 
     def with_overrides(self, **kw: Any) -> TaskStack:
-        """Copy with fields replaced (e.g. ``horizon`` for a shorter suite cell)."""
-        hcc = dict(self.hcc)
-        hcc.update(kw.pop("hcc", {}))
+        """Copy with fields replaced (e.g. ``horizon`` for a shorter suite cell).
+
+        ``hcc`` may be a mapping of ``[hcc]`` options to change (validated against :class:`HCCConfig`).
+        """
+        over = kw.pop("hcc", None)
+        hcc = self.hcc if over is None else hcc_config.from_mapping(over, base=self.hcc)
         return replace(self, hcc=hcc, **kw)
 
     def config(self) -> dict[str, Any]:
@@ -238,7 +210,7 @@ class TaskStack:
                 return {k: conv(getattr(v, k)) for k in v.__dataclass_fields__}
             if isinstance(v, tuple | list):
                 return [conv(x) for x in v]
-            if isinstance(v, dict):
+            if isinstance(v, Mapping):
                 return {k: conv(x) for k, x in sorted(v.items())}
             if isinstance(v, TaskSpec):
                 return {k: conv(getattr(v, k)) for k in v.__dataclass_fields__}
@@ -482,14 +454,15 @@ def parse_task_stack(doc: dict[str, Any], path: str, name: str, robot: Any | Non
 
     hcc_doc = doc.get("hcc", {})
     _check_keys(ctx, "hcc", hcc_doc, "hcc")
-    hcc = dict(HCC_DEFAULTS)
+    hcc_values: dict[str, Any] = {}
     for k, v in hcc_doc.items():
-        if (("hcc", k)) in _CHOICES:
-            hcc[k] = ctx.choice("hcc", k, v)
-        elif isinstance(HCC_DEFAULTS[k], bool):
-            hcc[k] = ctx.boolean(f"hcc.{k}", v)
+        if k in ("margin", "chance_margin"):
+            hcc_values[k] = ctx.number(f"hcc.{k}", v, lambda x: 0 < x <= 1, "a number in (0, 1]")
+        elif problem := hcc_config.check_value(k, v):
+            raise ctx.fail(f"hcc.{k}", problem)
         else:
-            hcc[k] = ctx.number(f"hcc.{k}", v, lambda x: 0 < x <= 1, "a number in (0, 1]")
+            hcc_values[k] = v
+    hcc = hcc_config.from_mapping(hcc_values)
 
     return TaskStack(
         name=name,
@@ -563,60 +536,6 @@ def _parse_mismatch(ctx: _Ctx, doc: Any, n: int) -> Mismatch | None:
     return Mismatch(mass, inertia, friction if any(friction) else (), int(delay), seed)
 
 
-def noise_floors(stack: TaskStack, robot: Any) -> list[np.ndarray]:
-    """Last-step noise floor of every task's terminal position covariance.
-
-    The noise of the last interval enters ``x_N`` after the last control, so no policy can remove it:
-    ``Σ_{i,N} ⪰ J_i(q^d_N) [I 0] C_{N−1} W C_{N−1}ᵀ [I 0]ᵀ J_i(q^d_N)ᵀ`` at the noise-free reference
-    (:func:`hccbench.sim.last_step_floor`): ``J W Jᵀ · s`` with ``s = Δt`` (intensity) or ``1`` (per-step) for the
-    position model, and ``C_{N−1} = s B_{N−1}`` (``s = 1/√Δt`` or 1) for the actuator model.
-
-    Returns:
-        One (n_i x n_i) floor per task.
-    """
-    from hccbench.scenario import build_scenario
-
-    sc = build_scenario(stack, robot=robot)
-    qN = sc.X_ref[-1][: robot.n]
-    _, _, B_last = sc.plant.step_jacobians(sc.X_ref[-2], sc.U_ref[-1])
-    C_last = sc.plant.noise_input(B_last)
-    return [last_step_floor(robot.task_jacobian(qN, t.map), C_last, stack.W) for t in stack.tasks]
-
-
-def floor_ratios(stack: TaskStack, robot: Any) -> list[float]:
-    """Per task, how far the bound lies above its last-step floor: the largest ``r`` with ``Σ^d ⪰ r · floor``.
-
-    ``r = 1 / λ_max(L⁻¹ F L⁻ᵀ)`` with ``Σ^d = L Lᵀ`` and ``F`` the floor (:func:`noise_floors`); ``inf`` when the
-    floor is zero. The built-in stacks keep ``r ≥ 1.5`` (issue 12): a bound at the floor leaves a controller
-    nothing to do but cancel the last interval's noise, which none can.
-    """
-    out = []
-    for t, floor in zip(stack.tasks, noise_floors(stack, robot), strict=True):
-        L = np.linalg.cholesky(t.sigma_d)
-        Li = np.linalg.inv(L)
-        top = float(np.linalg.eigvalsh(Li @ floor @ Li.T).max())
-        out.append(math.inf if top <= 0.0 else 1.0 / top)
-    return out
-
-
-def check_noise_floors(stack: TaskStack, robot: Any) -> None:
-    """Raise a one-line :class:`TaskFileError` if a terminal bound ``Σ^d`` lies below its noise floor."""
-    for i, (t, floor) in enumerate(zip(stack.tasks, noise_floors(stack, robot), strict=True)):
-        gap = np.linalg.eigvalsh(t.sigma_d - floor).min()
-        if gap < 0:
-            dt_factor = " Δt" if stack.noise_mode == "intensity" else ""
-            form = f"J W Jᵀ{dt_factor}" if stack.noise_model == "position" else "J B W Bᵀ Jᵀ / Δt, actuator noise"
-            raise TaskFileError(
-                stack.path,
-                f"task[{i}].sigma_d",
-                f"bound {np.diag(t.sigma_d).round(6).tolist()} lies below the last-step noise floor "
-                f"{np.diag(floor).round(6).tolist()} ({form} at "
-                f"the terminal reference; smallest eigenvalue of Σ^d − floor {gap:.3g}): infeasible for "
-                "every "
-                "controller; raise sigma_d or lower noise.W",
-            )
-
-
 _TOML_LINE = re.compile(r"at line (\d+)")
 _TOML_HEADER = re.compile(r"^\s*(\[\[?)\s*([A-Za-z0-9_.\-]+)\s*\]")
 _TOML_KEY = re.compile(r"^\s*([A-Za-z0-9_\-]+)\s*=")
@@ -664,17 +583,16 @@ def _syntax_error_key(text: str, message: str) -> str:
     return f"{table}.{key.group(1)}" if table else key.group(1)
 
 
-def load_task_file(
-    path: str, name: str | None = None, robot: Any | None = None, check_floor: bool = True
-) -> TaskStack:
+def load_task_file(path: str, name: str | None = None, robot: Any | None = None) -> TaskStack:
     """Read and validate a TOML task file.
+
+    The noise floors of the terminal bounds depend on the reference rollout: they are checked once, when the
+    scenario is built (:func:`hccbench.scenario.build_scenario`), not here.
 
     Args:
         path: File path.
         name: Stack name (default: the file stem).
         robot: Robot instance to validate against (default: loaded from the registry).
-        check_floor: Check every terminal bound against its last-step noise floor
-            (:func:`check_noise_floors`).
 
     Raises:
         TaskFileError: Unreadable file, TOML syntax error, or a bad entry.
@@ -697,10 +615,7 @@ def load_task_file(
                 robot = registry.load("robots", rname)()
             except UnknownPluginError as exc:
                 raise TaskFileError(str(path), "stack.robot", str(exc)) from exc
-    stack = parse_task_stack(doc, str(path), name or p.stem, robot=robot)
-    if check_floor:
-        check_noise_floors(stack, robot)
-    return stack
+    return parse_task_stack(doc, str(path), name or p.stem, robot=robot)
 
 
 def resolve_task(name_or_path: str) -> TaskStack:

@@ -17,8 +17,8 @@ import numpy as np
 
 from hccbench import registry
 from hccbench.evaluate import evaluate
-from hccbench.scenario import build_scenario
-from hccbench.taskfile import load_task_file, noise_floors
+from hccbench.scenario import build_scenario, noise_floors
+from hccbench.taskfile import load_task_file
 
 LEVEL_ONE, MIDDLE, POSTURE, FLOOR = 0.5, 0.6, 2.0, 1.5  # the stacks' rules (module docstring)
 
@@ -50,9 +50,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--samples", type=int, default=1000)
     ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args(argv)
-    st = load_task_file(args.task, check_floor=False)
+    st = load_task_file(args.task)
     robot = registry.load("robots", st.robot)()
-    sc = build_scenario(st, robot=robot)
+    sc = build_scenario(st, robot=robot, check_floor=False)
     n = robot.n
     print(f"{st.name}: N = {st.horizon}, Δt = {st.dt} s, T = {st.horizon * st.dt:.3f} s, {n} joints")
     for t in st.tasks:
@@ -72,7 +72,7 @@ def main(argv: list[str] | None = None) -> int:
             at = (np.abs(r.rollouts.U) >= sc.torque_limit * (1 - 1e-12)).any(axis=2).sum(axis=0)
             print(f"  osc runs at a torque bound per stage: {at.tolist()}")
         covs[r.label] = [np.atleast_2d(np.cov(xs[keep, -1, : t.dim].T)) for t, xs in zip(st.tasks, r.task_states)]
-    for i, (t, F) in enumerate(zip(st.tasks, noise_floors(st, robot))):
+    for i, (t, F) in enumerate(zip(st.tasks, noise_floors(sc))):
         C, H = covs["osc"][i], covs["hqp"][i]
         to_floor = 1.0 / relative(F, t.sigma_d).max() if np.abs(F).max() > 0 else np.inf
         g = relative(t.sigma_d, C)

@@ -1,7 +1,7 @@
 """Independent second implementation of the history-feedback HCC task SDPs, written directly in cvxpy.
 
 This module is a *cross-check*: it re-derives docs/method.md sections 1-4 without using the production
-lifting/assembly code (``hccbench.hcc.lifting``, ``hccbench.hcc.sdp``, ``hccbench.controllers.hcc``). It only
+lifting/assembly code (``hccbench.hcc.history``, ``hccbench.controllers.hcc``). It only
 shares the plant Jacobians (``hccbench.sim.linearize``), the task output Jacobians
 (``Robot.task_output_jacobian``), the null-space basis (``hccbench.hcc.nullspace.nullspace_basis``) and the
 chi helpers (``hccbench.hcc.chi``).

@@ -24,8 +24,9 @@ from hccbench.controllers.hcc import HCC
 from hccbench.controllers.hcc_sf import HCCStateFeedback
 from hccbench.controllers.hqp import HQP
 from hccbench.evaluate import RunRequest, evaluate, summarize
-from hccbench.hcc import sf
+from hccbench.hcc import build
 from hccbench.hcc.chi import chance_radii
+from hccbench.hcc.perstage.stack import sdp_levels, solve_stack
 from hccbench.hcc.torque import prob_within, z_two_sided
 from hccbench.metrics import clip_counts, clopper_pearson
 from hccbench.scenario import build_scenario
@@ -149,7 +150,7 @@ def test_hcc_on_arm(arm, solved):
         mu = pred.mean if full else pred.mean[:, : t.dim]
         inside = np.linalg.norm(sel - mu[None], axis=-1)[:, 1 : sc.N] <= eps[i]
         check_probabilities(inside, None, t.eta, ALPHA / n_checks)
-    tl = pol.info["torque_limits"]
+    tl = pol.report.details["torque_limits"]
     assert tl["kept"] and tl["prob_min"] >= st.torque_eta - 1e-9
     lim = sc.torque_limit
     J = np.flatnonzero(np.isfinite(lim))
@@ -276,16 +277,15 @@ def test_hcc_sf_torque_rows_hold_on_the_linear_model():
     Monte Carlo must agree with the predicted per-stage probabilities.
     """
     sc = build_scenario(torque_fixture("ur5"))
-    model, tasks = sf.linear_model(sc), sf.tasks_from_scenario(sc)
-    opts = sf.options_from_stack(sc)
-    assert opts.torque is not None
+    problem = build.problem(sc)
+    assert problem.torque is not None
     from hccbench.conic import make_solver
 
-    res = sf.solve_stack(model, tasks, make_solver("clarabel"), opts, ntasks=1)
+    res = solve_stack(problem, sdp_levels(make_solver("clarabel")), ntasks=1)
     assert res.status == "ok", res.message
     ti = res.tasks[0].info["torque"]
-    assert ti["violation"] <= opts.accept_tol and ti["kappa"] == pytest.approx(0.95**2)
-    from hccbench.controllers.hcc_sf import StateFeedbackPolicy
+    assert ti["violation"] <= 1e-4 and ti["kappa"] == pytest.approx(0.95**2)  # 1e-4: SDPOptions.accept_tol
+    from hccbench.policies import StateFeedbackPolicy
 
     policy = StateFeedbackPolicy(sc.X_ref, sc.U_ref, res.loop.H, res.loop.v)
     _, U = linear_rollout(sc, policy, S_LIN, seed=11)

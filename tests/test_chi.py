@@ -10,7 +10,7 @@ import pytest
 from scipy import special, stats
 
 from hccbench.hcc import chi
-from hccbench.hcc.sdp import chance_setup, resolve_options
+from hccbench.hcc.chance import stack_specs
 from hccbench.taskfile import resolve_task
 
 EPS = [0.5, 1.0, 1.7, 2.5, 3.0, 3.644]
@@ -89,16 +89,20 @@ def test_bounds_imply_the_chance_constraint() -> None:
 def test_paper_scenario_bounds() -> None:
     # docs/method.md §8: ε = 3.644, 3.644 and c = 1.0 (task 1, d = 4), 1.44 (task 2, d = 2)
     stack = resolve_task("dipc_paper")
-    ch = chance_setup(stack, resolve_options(stack, None))
-    assert [c["dim"] for c in ch] == [4, 2]
-    assert ch[0]["eps"] == pytest.approx(3.644, abs=1e-3) and ch[1]["eps"] == ch[0]["eps"]
-    assert ch[0]["bound"] == pytest.approx(1.0, abs=1e-12)  # c_1 = 1 exactly: ε_1² = χ²_4(η)
-    assert ch[1]["bound"] == pytest.approx(ch[0]["eps"] ** 2 / stats.chi2.ppf(0.99, 2), rel=1e-12)
-    assert ch[1]["bound"] == pytest.approx(1.44, abs=5e-3)
+    ch = stack_specs(stack)
+    assert [c.dim for c in ch] == [4, 2]
+    assert ch[0].eps == pytest.approx(3.644, abs=1e-3) and ch[1].eps == ch[0].eps
+    assert ch[0].bound == pytest.approx(1.0, abs=1e-12)  # c_1 = 1 exactly: ε_1² = χ²_4(η)
+    assert ch[1].bound == pytest.approx(ch[0].eps**2 / stats.chi2.ppf(0.99, 2), rel=1e-12)
+    assert ch[1].bound == pytest.approx(1.44, abs=5e-3)
+    assert ch[0].stages == tuple(range(1, stack.horizon))  # 1..N−1 (docs/method.md 8.1)
     # positions only: d = 2, 1
-    pos = chance_setup(stack, resolve_options(stack, {"chance_state": "position"}))
-    assert [c["dim"] for c in pos] == [2, 1]
-    assert pos[0]["bound"] == pytest.approx(1.0, abs=1e-12)
+    pos = stack_specs(stack, stack.hcc.replace(chance_state="position"))
+    assert [c.dim for c in pos] == [2, 1]
+    assert pos[0].bound == pytest.approx(1.0, abs=1e-12)
+    assert pos[0].select(np.arange(4.0)).tolist() == [0.0, 1.0]  # the position part of the task state
     # Markov/trace: (1 − η) ε²
-    tr = chance_setup(stack, resolve_options(stack, {"chance": "trace"}))
-    assert tr[0]["bound"] == pytest.approx(0.01 * stats.chi2.ppf(0.99, 4), rel=1e-12)
+    tr = stack_specs(stack, stack.hcc.replace(chance="trace"))
+    assert tr[0].bound == pytest.approx(0.01 * stats.chi2.ppf(0.99, 4), rel=1e-12)
+    # with terminal_chance the stage N is constrained too
+    assert stack_specs(stack, stack.hcc.replace(terminal_chance=True))[0].stages[-1] == stack.horizon

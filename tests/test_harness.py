@@ -68,7 +68,10 @@ def _main(argv: list[str], capsys) -> tuple[int, str]:
         (["run", "--task", "dipc_papr"], "Did you mean 'dipc_paper'?"),
         (["run", "--controller", "osc,hcx"], "controller 'hcx' is not registered"),
         (["run", "--solver", "clarabell"], "solver 'clarabell' is not registered"),
-        (["run", "--suite", "nosuch"], "unknown suite 'nosuch' (valid: all-robots, default, paper, scaling, smoke)"),
+        (
+            ["run", "--suite", "nosuch"],
+            "unknown suite 'nosuch' (valid: all-robots, default, paper, robustness, scaling, smoke)",
+        ),
         (["run", "--suite", "smok"], "Did you mean 'smoke'?"),
         (["run", "--suite", "smoke", "--robot", "panda"], "no cells to run"),
         (["run", "--samples", "-3"], "expected a positive integer, got -3"),

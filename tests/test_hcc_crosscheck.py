@@ -35,7 +35,7 @@ a direct simulation of the linear recursion) run even when the production module
 
 from __future__ import annotations
 
-import importlib.util
+import inspect
 
 import numpy as np
 import pytest
@@ -50,15 +50,17 @@ from crosscheck_hcc import (
 )
 
 from hccbench import registry
+from hccbench.conic import make_solver
+from hccbench.hcc import build
+from hccbench.hcc import config as hcc_config
+from hccbench.hcc.history.lifting import build_model as prod_model
+from hccbench.hcc.history.solve import solve_sdp
+from hccbench.hcc.history.stack import HistoryOptions, solve_stack
 from hccbench.robot import TaskMapSpec
 from hccbench.scenario import build_scenario
 from hccbench.sim import linearize, psd_factor
 from hccbench.taskfile import parse_task_stack, resolve_task
 
-PRODUCTION = all(
-    importlib.util.find_spec(m) is not None
-    for m in ("hccbench.hcc.sdp", "hccbench.hcc.lifting", "hccbench.controllers.hcc")
-)
 BACKENDS = ("clarabel", "scs", "cvxpy:CLARABEL")
 # (same-input, end-to-end) relative cost tolerances; see the module docstring. Constraint residuals: bound_tolerance.
 TOL = {"ip": (1e-5, 1e-4), "scs": (1e-4, 1e-3)}
@@ -195,9 +197,6 @@ def mine_dipc30(dipc30):
 
 
 # ------------------------------------------------------------------------------- against the production path
-needs_production = pytest.mark.skipif(not PRODUCTION, reason="hccbench.hcc.sdp / lifting / controllers.hcc missing")
-
-
 def usable(backend: str) -> tuple[bool, str]:
     name = backend.split(":")[0]
     if name not in registry.names("solvers"):
@@ -209,14 +208,15 @@ def usable(backend: str) -> tuple[bool, str]:
 
 
 def production(sc, backend: str, options: dict | None = None, accuracy: str = "default"):
-    from hccbench.conic import make_solver
-    from hccbench.hcc.lifting import build_model as prod_model
-    from hccbench.hcc.sdp import solve_stack
-
+    """The production history formulation on a scenario; ``options`` may hold [hcc] keys and solve settings."""
     ok, reason = usable(backend)
     if not ok:
         pytest.skip(f"{backend}: {reason}")
-    return solve_stack(prod_model(sc), sc.stack, make_solver(backend), accuracy=accuracy, options=options)
+    opts = dict(options or {})
+    cfg = {k: opts.pop(k) for k in list(opts) if k in hcc_config.KEYS}
+    problem = build.problem(sc, sc.stack.hcc.replace(**cfg) if cfg else None)
+    hopts = HistoryOptions.from_mapping({"hierarchy": sc.stack.hcc.hierarchy, **opts})
+    return solve_stack(prod_model(problem), make_solver(backend), accuracy=accuracy, options=hopts)
 
 
 def torques(sol) -> list[tuple[np.ndarray, np.ndarray]]:
@@ -232,8 +232,8 @@ ROUNDING = 1e-9
 def bound_tolerance(task_solution) -> float:
     """Relative violation of an imposed bound that a production task's *accepted* point may show.
 
-    Every bound is imposed in units of itself, ``[[I − D Dᵀ, F], [Fᵀ, I]] ⪰ 0`` (hccbench/hcc/sdp.py
-    ``_bound_piece``; an SOC when the block is 1-D), and the accepted point's cones hold to its verified
+    Every bound is imposed in units of itself, ``[[I − D Dᵀ, F], [Fᵀ, I]] ⪰ 0`` (hccbench/hcc/history/assembly.py
+    ``bound_piece``; an SOC when the block is 1-D), and the accepted point's cones hold to its verified
     residual ``ε`` (``info["verification"]``: the smallest eigenvalue over all PSD cones, the smallest SOC
     margin), which the production accepts only up to the back-end's ``verify_tol`` x max(1, ‖b‖∞) (optimal:
     1e-6 for Clarabel) or ``accept_tol`` x that (inaccurate: 1e-5). ``M + εI ⪰ 0`` gives, by the Schur
@@ -242,10 +242,6 @@ def bound_tolerance(task_solution) -> float:
     the DIPC, N = 10, chance_margin 1 (AMD EPYC, Haswell kernel): ε = 6.5e-7 on task 2, violation 1.29e-6
     = 2ε; a 1 % error of the production's covariance (1e-2) stays far outside.
     """
-    import inspect
-
-    from hccbench.hcc.sdp import solve_sdp
-
     ver = task_solution.info.get("verification") or {}
     eps = max(0.0, -float(ver.get("psd_min_eig", 0.0)), -float(ver.get("soc_min", 0.0)))
     cg_tol = float(inspect.signature(solve_sdp).parameters["cg_tol"].default)
@@ -297,17 +293,13 @@ def compare(
     return sol
 
 
-@needs_production
 def test_prestabiliser_gains_agree(dipc30):
-    from hccbench.hcc.lifting import build_model as prod_model
-
     A, B = linearize(dipc30.plant, dipc30.X_ref, dipc30.U_ref)
     K = tvlqr_gains(A, B)
-    Kp = prod_model(dipc30).K_pre
+    Kp = prod_model(build.problem(dipc30)).K_pre
     assert np.abs(K - Kp).max() < 1e-9 * np.abs(K).max()
 
 
-@needs_production
 @pytest.mark.parametrize("backend", BACKENDS)
 def test_dipc_n30_chance_off_costs_agree(dipc30, mine_dipc30, backend):
     compare(dipc30, backend, "off", mine_dipc30)
@@ -321,13 +313,11 @@ def mine_dipc10(dipc10):
     return res
 
 
-@needs_production
 @pytest.mark.parametrize("backend", BACKENDS)
 def test_dipc_n10_chance_on_costs_agree(dipc10, mine_dipc10, backend):
     compare(dipc10, backend, "lmax", mine_dipc10, chance_margin=dipc10.stack.hcc["margin"])
 
 
-@needs_production
 def test_dipc_n10_chance_on_without_chance_margin_agrees(dipc10):
     """docs/method.md's literal definition (margin on the terminal bound only): ``chance_margin = 1``.
 
@@ -350,25 +340,20 @@ def test_dipc_n10_chance_on_without_chance_margin_agrees(dipc10):
     check_production_solution(dipc10, sol, True, dipc10.stack.hcc["margin"], 1.0)
 
 
-@needs_production
 def test_hcc_controller_reports_the_same_costs_and_predictions(dipc30, mine_dipc30):
     """The ``hcc`` controller plugin: per-task objectives and terminal position covariance predictions.
 
     The predictions of the executed closed loop are compared with the cvxpy path's model evaluated on the same
     policy (tight), the objectives with the cvxpy optimum (tolerances as above).
     """
-    from hccbench.conic import make_solver
-    from hccbench.hcc.lifting import build_model as prod_model
-    from hccbench.hcc.sdp import solve_stack
-
     ctrl = registry.load("controllers", "hcc")()
     pol = ctrl.prepare(dipc30, make_solver("clarabel"))
     assert pol.status == "ok", pol.message
     names = [t.name for t in dipc30.stack.tasks]
-    J = [pol.info["tasks"][nm]["objective"] for nm in names]
+    J = [pol.report.level(nm).objective for nm in names]
     assert rel(J[0], mine_dipc30[0]["objective"]) < TOL["ip"][0]
     assert rel(J[1], mine_dipc30[1]["objective"]) < TOL["ip"][1]
-    sol = solve_stack(prod_model(dipc30), dipc30.stack, make_solver("clarabel"))
+    sol = production(dipc30, "clarabel")
     assert [t.objective for t in sol.tasks] == J  # the controller runs the same deterministic solve
     final = evaluate_torques(build_model(dipc30), dipc30, torques(sol))[-1]["cov_N_all"]
     for task in dipc30.stack.tasks:
@@ -377,7 +362,6 @@ def test_hcc_controller_reports_the_same_costs_and_predictions(dipc30, mine_dipc
         assert np.allclose(pred, final[task.name], rtol=1e-8, atol=1e-10 * np.abs(task.sigma_d).max())
 
 
-@needs_production
 def test_dipc_n30_without_prestabiliser_agrees():
     """Pre-stabilisation off on both sides (DIPC, N = 30, chance off; Clarabel).
 
@@ -398,13 +382,11 @@ def mine_ur5(ur5):
     return res
 
 
-@needs_production
 @pytest.mark.parametrize("backend", BACKENDS)
 def test_ur5_two_levels_chance_on_costs_agree(ur5, mine_ur5, backend):
     compare(ur5, backend, "lmax", mine_ur5, chance_margin=ur5.stack.hcc["margin"])
 
 
-@needs_production
 @pytest.mark.slow
 @pytest.mark.parametrize("backend", ["clarabel", "scs"])
 def test_dipc_n30_chance_on_costs_agree(backend):

@@ -5,11 +5,13 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from hccbench.hcc import lifting
-from hccbench.hcc.prestab import riccati, tvlqr_gain
-from hccbench.hcc.sdp import ClosedLoop, SDPData, make_data
+from hccbench.hcc import build
+from hccbench.hcc.history import lifting
+from hccbench.hcc.history.data import SDPData, make_data
+from hccbench.hcc.history.loop import ClosedLoop
+from hccbench.hcc.riccati import riccati, tvlqr_gain
 from hccbench.scenario import build_scenario
-from hccbench.sim import linearize
+from hccbench.sim import linearize, psd_factor
 from hccbench.taskfile import resolve_task
 
 
@@ -36,7 +38,7 @@ def random_causal(rng: np.random.Generator, N: int, nu: int, r0: int, nw: int) -
 @pytest.fixture(scope="module")
 def dipc():
     sc = build_scenario(resolve_task("dipc_paper").with_overrides(horizon=12))
-    return sc, lifting.build_model(sc)
+    return sc, lifting.build_model(build.problem(sc))
 
 
 def test_causal_column_bookkeeping() -> None:
@@ -52,7 +54,7 @@ def test_causal_column_bookkeeping() -> None:
 def test_lifted_matrices_equal_explicit_transition_products() -> None:
     A, B, C, Wh, S0, K, _ = random_system(0)
     N, nx, nu = B.shape
-    lm = lifting.lift(A, B, C, Wh, S0, K)
+    lm = lifting.lift(A, B, C @ Wh, S0, K)
     Abar = A + B @ K
 
     def phi(t: int, s: int) -> np.ndarray:
@@ -76,7 +78,7 @@ def test_lifted_closed_loop_equals_step_by_step_simulation(seed: int) -> None:
     N, nx, nu = B.shape
     r0, nw = S0.shape[1], Wh.shape[1]
     r_t = lifting.stage_columns(N, r0, nw)
-    lm = lifting.lift(A, B, C, Wh, S0, K)
+    lm = lifting.lift(A, B, C @ Wh, S0, K)
     L = random_causal(rng, N, nu, r0, nw)
     ff = rng.normal(size=nu * N)
     mu0 = rng.normal(size=nx)
@@ -97,11 +99,29 @@ def test_lifted_closed_loop_equals_step_by_step_simulation(seed: int) -> None:
         assert np.all(X[t * nx : (t + 1) * nx, r_t[t] :] == 0.0)
 
 
+def test_per_stage_noise_factor_lifts_to_its_lyapunov_recursion() -> None:
+    # a stage-dependent factor C_τ (e.g. actuator noise entering through B_τ): 𝒜_ζ𝒜_ζᵀ stage blocks follow
+    # Σ_{t+1} = Ā Σ_t Āᵀ + C_t C_tᵀ, and a per-stage factor equal at every stage lifts exactly like the constant one
+    A, B, C, Wh, S0, K, rng = random_system(6)
+    N, nx, _ = B.shape
+    Cw = np.stack([C @ Wh * (1.0 + 0.5 * t) + 0.1 * rng.normal(size=(nx, Wh.shape[1])) for t in range(N)])
+    lm = lifting.lift(A, B, Cw, S0, K)
+    Abar = A + B @ K
+    Sig = S0 @ S0.T
+    for t in range(N + 1):
+        F = lm.calAz[t * nx : (t + 1) * nx]
+        assert np.allclose(F @ F.T, Sig, rtol=1e-10, atol=1e-10)
+        if t < N:
+            Sig = Abar[t] @ Sig @ Abar[t].T + Cw[t] @ Cw[t].T
+    same = lifting.lift(A, B, np.broadcast_to(C @ Wh, (N, *(C @ Wh).shape)).copy(), S0, K)
+    np.testing.assert_array_equal(same.calAz, lifting.lift(A, B, C @ Wh, S0, K).calAz)
+
+
 def test_noise_factor_matches_lyapunov_recursion() -> None:
     # 𝒜_ζ𝒜_ζᵀ stage blocks = Σ_{t+1} = Ā Σ_t Āᵀ + C W Cᵀ, Σ_0 = S0 S0ᵀ (independent recursion)
     A, B, C, Wh, S0, K, _ = random_system(4)
     N, nx, _ = B.shape
-    lm = lifting.lift(A, B, C, Wh, S0, K)
+    lm = lifting.lift(A, B, C @ Wh, S0, K)
     Abar = A + B @ K
     W = Wh @ Wh.T
     Sig = S0 @ S0.T
@@ -122,19 +142,19 @@ def test_thin_factors_have_no_zero_columns() -> None:
     assert S0.shape == (6, 2) and np.all(np.linalg.norm(S0, axis=0) > 0)
     assert np.allclose(S0 @ S0.T, np.block([[q_cov, np.zeros((3, 3))], [np.zeros((3, 3)), np.zeros((3, 3))]]))
     W = np.array([[2.0, 1.0, 0.0], [1.0, 0.5, 0.0], [0.0, 0.0, 0.0]])  # rank 1
-    Wh = lifting.noise_factor(W)
+    Wh = psd_factor(W)
     assert Wh.shape == (3, 1) and np.allclose(Wh @ Wh.T, W)
 
 
 def test_dipc_model_matches_plant_jacobians_and_task_outputs(dipc) -> None:
     sc, m = dipc
     A, B = linearize(sc.plant, sc.X_ref, sc.U_ref)
-    assert np.array_equal(m.A, A) and np.array_equal(m.B, B)
+    assert np.array_equal(m.model.A, A) and np.array_equal(m.model.B, B)
     assert m.r0 == 3 and m.nw == 3 and m.r == 3 + 3 * m.N
-    assert np.allclose(m.mu0, 0.0)  # the reference starts at μ_q0
+    assert np.allclose(m.model.mu0, 0.0)  # the reference starts at μ_q0
     # G (S-3) against finite differences of the task state h(x) = [g(q); J(q) q̇]
     t = 5
-    tm = m.tasks[0]
+    tm = m.levels[0]
     spec = sc.stack.tasks[0].map
     x = sc.X_ref[t]
     n = sc.robot.n
@@ -152,24 +172,25 @@ def test_pathwise_nullspace_property(dipc) -> None:
     # J_k(q^d_τ) M(q^d_τ)^{-1} Z_{i,τ} = 0 for every k < i and τ, with orthonormal Z (S-7)
     sc, m = dipc
     n = sc.robot.n
-    for i, tm in enumerate(m.tasks):
+    J = [lv.G[:, : lv.n_pos, :n] for lv in m.levels]  # J_i(q^d_τ): the position block of G (S-3)
+    for i, tm in enumerate(m.levels):
         for t in range(m.N):
             Z = tm.Z[t]
             assert np.allclose(Z.T @ Z, np.eye(Z.shape[1]), atol=1e-12)
             Minv = np.linalg.inv(sc.robot.mass_matrix(sc.X_ref[t, :n]))
             for k in range(i):
-                assert np.abs(m.tasks[k].J[t] @ Minv @ Z).max() < 1e-10
+                assert np.abs(J[k][t] @ Minv @ Z).max() < 1e-10
             # p_i = n − rank J_{<i}
-            rank = np.linalg.matrix_rank(np.vstack([m.tasks[k].J[t] for k in range(i)])) if i else 0
+            rank = np.linalg.matrix_rank(np.vstack([J[k][t] for k in range(i)])) if i else 0
             assert Z.shape[1] == n - rank
-    assert [tm.Z[0].shape[1] for tm in m.tasks] == [3, 1]
+    assert [tm.Z[0].shape[1] for tm in m.levels] == [3, 1]
 
 
 def test_only_causal_entries_are_variables(dipc) -> None:
     # free entries of 𝐋_i: Σ_τ p_τ r_τ (docs/method.md §10: 4185 / 1395 at N = 30), pack/unpack round trip
     sc, m = dipc
-    for i, tm in enumerate(m.tasks):
-        loop = ClosedLoop(m.lifted, np.zeros(m.n * m.N), np.zeros((m.n * m.N, m.r)), m.mu0)
+    for i, tm in enumerate(m.levels):
+        loop = ClosedLoop(m.lifted, np.zeros(m.n * m.N), np.zeros((m.n * m.N, m.r)), m.model.mu0)
         data: SDPData = make_data("t", m, loop, tm.Z, [], np.eye(m.n), "total" if i == 0 else "own+reaction")
         p = tm.p
         expected = int(sum(p[t] * m.r_t[t] for t in range(m.N)))
@@ -194,12 +215,12 @@ def test_prestabilised_lift_is_a_reparameterisation(dipc) -> None:
     sc, m = dipc
     rng = np.random.default_rng(7)
     L = random_causal(rng, m.N, m.n, m.r0, m.nw)
-    pre = ClosedLoop(m.lifted, np.zeros(m.n * m.N), L, m.mu0)
+    pre = ClosedLoop(m.lifted, np.zeros(m.n * m.N), L, m.model.mu0)
     U = pre.torque_factor()  # total torque, causal in ζ
-    open_loop = ClosedLoop(m.lift_with(None), np.zeros(m.n * m.N), U, m.mu0)
+    open_loop = ClosedLoop(m.lift_with(None), np.zeros(m.n * m.N), U, m.model.mu0)
     assert np.allclose(open_loop.state_factor(), pre.state_factor(), rtol=1e-9, atol=1e-9)
     # the pre-stabiliser is the TV-LQR gain of Q = I, R = 1e-2 I and it shrinks the open-loop spread
-    assert np.allclose(m.K_pre, tvlqr_gain(m.A, m.B, 1.0, 1e-2))
+    assert np.allclose(m.K_pre, tvlqr_gain(m.model.A, m.model.B, 1.0, 1e-2))
     X_ol = m.lift_with(None).calAz[-6:]
     X_cl = m.lifted.calAz[-6:]
     assert np.trace(X_cl @ X_cl.T) < np.trace(X_ol @ X_ol.T)
@@ -212,7 +233,7 @@ def test_riccati_matches_brute_force_quadratic_program() -> None:
     Q = np.diag(rng.uniform(0.5, 2.0, nx))
     R = np.diag(rng.uniform(0.5, 2.0, nu))
     P, _ = riccati(A, B, Q, R, 3 * Q)
-    lm = lifting.lift(A, B, np.zeros((nx, 1)), np.zeros((1, 1)), np.zeros((nx, 1)), None)
+    lm = lifting.lift(A, B, np.zeros((nx, 1)), np.zeros((nx, 1)), None)
     x0 = rng.normal(size=nx)
     Qb = np.kron(np.eye(N + 1), Q)
     Qb[-nx:, -nx:] = 3 * Q

@@ -10,20 +10,23 @@ import pytest
 
 from hccbench import conic
 from hccbench.conic import make_solver
-from hccbench.hcc import sdp
-from hccbench.hcc.lifting import build_model
-from hccbench.hcc.prestab import lqr_expected_cost, riccati
+from hccbench.errors import UsageError
+from hccbench.hcc import build
+from hccbench.hcc.history.lifting import build_model
+from hccbench.hcc.history.loop import ClosedLoop, markov_gains
+from hccbench.hcc.history.stack import HCCSolution, HistoryOptions, solve_stack
+from hccbench.hcc.riccati import lqr_expected_cost, riccati
 from hccbench.scenario import build_scenario
-from hccbench.taskfile import resolve_task
+from hccbench.taskfile import TaskStack, resolve_task
 
 TOL = 1e-6  # relative slack allowed on a constraint returned by an interior-point solve
 
 
-def paper(horizon: int, **hcc) -> sdp.TaskStack:
+def paper(horizon: int, **hcc) -> TaskStack:
     return resolve_task("dipc_paper").with_overrides(horizon=horizon, hcc=hcc)
 
 
-def single(horizon: int, hcc: dict, **task) -> sdp.TaskStack:
+def single(horizon: int, hcc: dict, **task) -> TaskStack:
     """Task 1 of the paper stack alone (solved along the two-task reference, see :func:`scenario_of`)."""
     base = resolve_task("dipc_paper")
     t1 = replace(base.tasks[0], **task)
@@ -34,22 +37,37 @@ _REFS: dict[int, object] = {}
 
 
 def scenario_of(stack):
-    """The scenario of a stack; a one-task stack keeps the paper's two-task OSC reference (same X_ref)."""
+    """The scenario of a stack; a one-task stack keeps the paper's two-task OSC reference (same X_ref).
+
+    Without the scenario's noise-floor check: the HCC layer's own check is under test here.
+    """
     if len(stack.tasks) == 2:
-        return build_scenario(stack)
+        return build_scenario(stack, check_floor=False)
     if stack.horizon not in _REFS:
         _REFS[stack.horizon] = build_scenario(paper(stack.horizon))
     return replace(_REFS[stack.horizon], stack=stack)
 
 
+def model_of(stack, prestabilize=None):
+    """The history model of a stack (its scenario via :func:`scenario_of`)."""
+    return build_model(build.problem(scenario_of(stack)), prestabilize=prestabilize)
+
+
+def run(m, stack, solver="clarabel", options=None, **kw) -> HCCSolution:
+    """solve_stack with the stack's hierarchy and the given option overrides."""
+    opts = HistoryOptions.from_mapping({"hierarchy": stack.hcc.hierarchy, **(options or {})})
+    backend = make_solver(solver) if isinstance(solver, str) else solver
+    return solve_stack(m, backend, options=opts, **kw)
+
+
 def solve(stack, solver: str = "clarabel", prestabilize=None, **kw):
     sc = scenario_of(stack)
-    m = build_model(sc, prestabilize=prestabilize)
-    return sc, m, sdp.solve_stack(m, stack, make_solver(solver), **kw)
+    m = model_of(stack, prestabilize)
+    return sc, m, run(m, stack, solver, **kw)
 
 
-def terminal_pos_cov(sol: sdp.HCCSolution, i: int) -> np.ndarray:
-    d = sol.model.tasks[i].dim
+def terminal_pos_cov(sol: HCCSolution, i: int) -> np.ndarray:
+    d = sol.model.levels[i].n_pos
     return sol.task_cov(i)[-1][:d, :d]
 
 
@@ -67,10 +85,10 @@ def test_single_task_without_active_constraints_is_finite_horizon_lqr(prestabili
     stack = single(15, {"chance": "off"}, sigma_d=1e6 * np.eye(2))
     sc, m, sol = solve(stack, prestabilize=prestabilize, accuracy="high", options={"cost_form": form})
     assert sol.ok and sol.tasks[0].status == conic.OPTIMAL
-    spec, tm = stack.tasks[0], m.tasks[0]
+    spec, tm, lm = stack.tasks[0], m.levels[0], m.model
     Q = [G.T @ spec.Rx @ G for G in tm.G]
-    P, K = riccati(m.A, m.B, Q[:-1], spec.Ru, Q[-1])
-    J_lqr = lqr_expected_cost(P, m.S0 @ m.S0.T, m.C @ m.Wh @ m.Wh.T @ m.C.T)
+    P, K = riccati(lm.A, lm.B, Q[:-1], spec.Ru, Q[-1])
+    J_lqr = lqr_expected_cost(P, lm.S0 @ lm.S0.T, lm.Cw @ lm.Cw.T)
     assert sol.tasks[0].objective == pytest.approx(J_lqr, rel=1e-6)
     assert sol.tasks[0].info["objective_solver"] == pytest.approx(J_lqr, rel=1e-6)
     # the optimal disturbance feedback is the LQR state feedback: Markov gains = Riccati gains
@@ -88,7 +106,7 @@ def test_objective_is_the_expected_cost_of_the_predictions() -> None:
     assert sol.ok
     spec = stack.tasks[0]
     cov, mean = sol.task_cov(0), sol.task_mean(0)
-    dev = mean - m.tasks[0].h_ref
+    dev = mean - m.levels[0].h_ref
     J = sum(np.trace(spec.Rx @ c) + d @ spec.Rx @ d for c, d in zip(cov, dev, strict=True))
     for t in range(m.N):
         U = sol.torque_factor(t)
@@ -101,14 +119,14 @@ def test_objective_is_the_expected_cost_of_the_predictions() -> None:
 
 def test_cost_forms_and_backends_agree() -> None:
     stack = single(10, {"chance": "lmax"})
-    m = build_model(scenario_of(stack))
+    m = model_of(stack)
     vals = {}
     for name, spec, opts in [
         ("hessian", "clarabel", {}),
         ("aux", "clarabel", {"cost_form": "aux"}),
         ("scs", "scs", {}),
     ]:
-        sol = sdp.solve_stack(m, stack, make_solver(spec), options=opts)
+        sol = run(m, stack, spec, options=opts)
         assert sol.ok, (name, sol.message)
         vals[name] = sol.tasks[0].objective
     assert vals["aux"] == pytest.approx(vals["hessian"], rel=1e-7)
@@ -166,13 +184,13 @@ def test_paper_chance_off_n30(paper_off_30) -> None:
 def test_paper_chance_on_n10(paper_on_10) -> None:
     sc, m, sol = paper_on_10
     check_stack(sc, m, sol)
-    ch = sdp.chance_setup(sc.stack, sdp.resolve_options(sc.stack, None))
+    ch = [lv.chance.bound for lv in m.levels]
     # every stage 1..N-1 meets λ_max(Cov(x_i,τ)) <= c_i on the final closed loop (preserved for task 1,
     # own bound 0.95 c_2 for task 2), although only the violated stages were imposed
     for i in range(2):
         cov = sol.task_cov(i)
         lam = np.array([np.linalg.eigvalsh(cov[t])[-1] for t in range(1, m.N)])
-        assert np.all(lam <= ch[i]["bound"] * (1 + TOL))
+        assert np.all(lam <= ch[i] * (1 + TOL))
     assert max(np.linalg.eigvalsh(sol.task_cov(0)[t])[-1] for t in range(1, m.N)) == pytest.approx(1.0, rel=1e-5)
     assert sol.tasks[0].info["active_chance_stages"]["ee"] == list(range(1, m.N))
 
@@ -181,8 +199,8 @@ def test_without_preservation_drift_coupling_breaks_task_one(paper_off_30) -> No
     # docs/method.md §3.5 [checked]: the null-space projection alone does not keep task 1's terminal covariance
     sc, _, _ = paper_off_30
     stack = sc.stack.with_overrides(hcc={"preserve": False})
-    m = build_model(sc)
-    sol = sdp.solve_stack(m, stack, make_solver("clarabel"))
+    m = build_model(build.problem(replace(sc, stack=stack)))
+    sol = run(m, stack)
     assert sol.ok
     assert sol.info["margin"] == 1.0
     assert not psd_le(terminal_pos_cov(sol, 0), stack.tasks[0].sigma_d, rel=0.1)
@@ -192,29 +210,28 @@ def test_without_preservation_drift_coupling_breaks_task_one(paper_off_30) -> No
 # ------------------------------------------------------------------------------------------ hierarchies
 def test_state_hierarchy_and_external_gains() -> None:
     stack = paper(10, chance="off", hierarchy="state")
-    sc = build_scenario(stack)
-    m = build_model(sc)
-    sol = sdp.solve_stack(m, stack, make_solver("clarabel"))
+    m = model_of(stack)
+    sol = run(m, stack)
     assert sol.ok and sol.info["hierarchy"] == "state"
     t1, t2 = sol.tasks
     assert t2.info["torque_cost"] == "own" and t2.info["hierarchy"] == "state"
     # task 2's model is built on A + B K^f, K^f = Markov gain of the closed loop after task 1
-    loop1 = sdp.ClosedLoop(m.lifted, t1.Zbig @ t1.v, t1.Zbig @ t1.L, m.mu0)
-    Kf, _, res1 = sdp.markov_gains(loop1)
+    loop1 = ClosedLoop(m.lifted, t1.Zbig @ t1.v, t1.Zbig @ t1.L, m.model.mu0)
+    Kf, _, res1 = markov_gains(loop1)
     assert np.allclose(t2.K_fixed, Kf) and res1.max() < 1e-5
     assert psd_le(terminal_pos_cov(sol, 0), stack.tasks[0].sigma_d)
     # the noise definition is a different, harder problem for task 2 (docs/method.md §11: 504 vs 9.1e4 at N = 30)
-    noise = sdp.solve_stack(m, paper(10, chance="off"), make_solver("clarabel"))
+    noise = run(m, paper(10, chance="off"))
     assert noise.ok and noise.tasks[0].objective == pytest.approx(t1.objective, rel=1e-9)
     assert t2.objective < noise.tasks[1].objective
     # externally given higher-priority gains (e.g. from hcc-sf) are used as given
-    ext = sdp.solve_stack(m, stack, make_solver("clarabel"), fixed_gains=[None, Kf])
+    ext = run(m, stack, fixed_gains=[None, Kf])
     assert ext.tasks[1].objective == pytest.approx(t2.objective, rel=1e-6)
-    zero = sdp.solve_stack(m, stack, make_solver("clarabel"), fixed_gains=[None, m.K_pre])
+    zero = run(m, stack, fixed_gains=[None, m.K_pre])
     assert np.allclose(zero.tasks[1].K_fixed, m.K_pre)
     assert zero.tasks[1].objective != pytest.approx(t2.objective, rel=1e-3)
-    with pytest.raises(sdp.UsageError, match="state"):
-        sdp.solve_stack(m, paper(10, chance="off"), make_solver("clarabel"), fixed_gains=[None, Kf])
+    with pytest.raises(UsageError, match="state"):
+        run(m, paper(10, chance="off"), fixed_gains=[None, Kf])
 
 
 # ------------------------------------------------------------------------------------------ options, statuses
@@ -222,7 +239,7 @@ def test_positions_only_and_trace_forms() -> None:
     stack = single(10, {"chance": "lmax", "chance_state": "position"})
     _, m, sol = solve(stack)
     assert sol.ok
-    c = sdp.chance_setup(stack, sdp.resolve_options(stack, None))[0]["bound"]
+    c = m.levels[0].chance.bound
     lam = [np.linalg.eigvalsh(sol.task_cov(0)[t][:2, :2])[-1] for t in range(1, m.N)]
     assert max(lam) <= c * (1 + TOL)
     # Markov/trace form tr Σ <= (1 − η) ε² (ε = 10: bound 1.0), own bound at the 0.95 margin
@@ -252,13 +269,13 @@ def test_per_step_noise_reading_is_infeasible() -> None:
 
 def test_time_limit_and_bad_options_are_statuses_or_usage_errors() -> None:
     stack = single(10, {"chance": "off"})
-    m = build_model(scenario_of(stack))
-    sol = sdp.solve_stack(m, stack, make_solver("clarabel"), time_limit=1e-9)
+    m = model_of(stack)
+    sol = run(m, stack, time_limit=1e-9)
     assert sol.status == conic.TIME_LIMIT and "time limit" in sol.message
-    with pytest.raises(sdp.UsageError, match="unknown HCC option 'margins'"):
-        sdp.solve_stack(m, stack, make_solver("clarabel"), options={"margins": 0.9})
-    with pytest.raises(sdp.UsageError, match="lmax, trace, off"):
-        sdp.solve_stack(m, stack, make_solver("clarabel"), options={"chance": "max"})
+    with pytest.raises(UsageError, match="unknown HCC option 'margins'"):
+        run(m, stack, options={"margins": 0.9})
+    with pytest.raises(ValueError, match="lmax, trace, off"):  # a problem option: the [hcc] table checks it
+        stack.with_overrides(hcc={"chance": "max"})
 
 
 # ------------------------------------------------------------------------------------------ slow
@@ -267,7 +284,7 @@ def test_paper_chance_on_n30() -> None:
     # Clarabel's equilibration fails on the preserve-constrained task 2; with it off both tasks solve
     stack = paper(30, chance="lmax")
     sc = build_scenario(stack)
-    m = build_model(sc)
-    sol = sdp.solve_stack(m, stack, make_solver("clarabel", equilibrate_enable=False))
+    m = build_model(build.problem(sc))
+    sol = run(m, stack, make_solver("clarabel", equilibrate_enable=False))
     check_stack(sc, m, sol)
     assert sol.tasks[0].info["active_chance_stages"]["ee"] == list(range(1, 30))

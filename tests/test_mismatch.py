@@ -74,8 +74,10 @@ def test_controllers_share_noise_on_the_mismatched_plant(model: str) -> None:
         nominal = nominal.with_overrides(noise_model="actuator", W=0.05 * np.eye(6))
     mm = Mismatch(mass=0.1, inertia=0.1, friction=(0.8,), delay=1, seed=0)
     stack = nominal.with_overrides(mismatch=mm)
-    sc = build_scenario(stack)
-    ref = build_scenario(nominal)
+    # check_floor=False: the actuator reading at this W puts the wrist's posture floor above the stack's bound,
+    # which is irrelevant to what is tested here (the noise samples every controller sees)
+    sc = build_scenario(stack, check_floor=False)
+    ref = build_scenario(nominal, check_floor=False)
     np.testing.assert_array_equal(sc.X_ref, ref.X_ref)  # the controllers' reference ignores the mismatch
     assert sc.sim_plant is not sc.plant and sc.plant.robot is sc.robot
     assert sc.sim_plant.delay == 1 and np.array_equal(sc.sim_plant.friction, np.full(6, 0.8))

@@ -16,15 +16,16 @@ import numpy as np
 import pytest
 from scipy import stats
 
+from hccbench import iteration as it
 from hccbench.conic import make_solver
-from hccbench.controllers.hcc import HCCPolicy
 from hccbench.controllers.hcc_iter import HCCIter
 from hccbench.errors import UsageError
+from hccbench.hcc import build
 from hccbench.hcc import curvature as cv
-from hccbench.hcc import iterative as it
-from hccbench.hcc.lifting import build_model
-from hccbench.hcc.sdp import solve_stack
+from hccbench.hcc.history.lifting import build_model
+from hccbench.hcc.history.stack import solve_stack
 from hccbench.metrics import largest_generalized_eig, unbiased_covariance
+from hccbench.policies import HistoryPolicy
 from hccbench.promise import VARIANT_BY_KEY, linear_rollout, linear_task_states, render_readme, run_cell
 from hccbench.robot import TaskMapSpec
 from hccbench.scenario import build_scenario
@@ -76,10 +77,10 @@ def test_small_noise_every_execution_agrees_with_the_linear_prediction(small) ->
     # (measured at 1e-2: the history solution's end effector is still 1.27x its prediction, the per-stage one 1.02x)
     sc = small
     solver = make_solver("clarabel")
-    model = build_model(sc)
-    sol = solve_stack(model, sc.stack, solver)
+    model = build_model(build.problem(sc))
+    sol = solve_stack(model, solver)
     assert sol.ok, sol.message
-    policies = {ex: (HCCPolicy(model, sol, ex), sol.predictions()) for ex in ("reconstruction", "markov")}
+    policies = {ex: (HistoryPolicy(model, sol, ex), sol.predictions()) for ex in ("reconstruction", "markov")}
     eps, _, _ = it.base_radii(sc)
     bounds = [t.sigma_d for t in sc.stack.tasks]
     fast = it.solve_base(
@@ -105,16 +106,16 @@ def test_small_noise_every_execution_agrees_with_the_linear_prediction(small) ->
 def test_linear_rollout_reproduces_the_linear_prediction(small) -> None:
     # the report's "linear" column: the policy on the linear model (S-2) with the linearised outputs (S-3)
     sc = build_scenario(resolve_task("dipc_paper").with_overrides(horizon=10))
-    model = build_model(sc)
-    sol = solve_stack(model, sc.stack, make_solver("clarabel"))
-    pol = HCCPolicy(model, sol, "reconstruction")
+    model = build_model(build.problem(sc))
+    sol = solve_stack(model, make_solver("clarabel"))
+    pol = HistoryPolicy(model, sol, "reconstruction")
     bank = sc.bank(5, 30)
     ro = linear_rollout(sc.plant, pol, model.x_ref, model.u_ref, sc.initial_states(bank), bank)
     zeta = np.concatenate([bank.zeta0, bank.xi.reshape(30, -1)], axis=1)
     exact = model.x_ref.ravel() + sol.loop.state_mean() + zeta @ sol.loop.state_factor().T
     assert np.allclose(ro.X.reshape(30, -1), exact, atol=1e-9)  # sample-wise, reconstruction is exact there
     ts = linear_task_states(sc, model.x_ref, ro.X)
-    for i, tm in enumerate(model.tasks):
+    for i, tm in enumerate(model.levels):
         lin = tm.h_ref[None] + np.einsum("tij,stj->sti", tm.G, ro.X - model.x_ref[None])
         assert np.allclose(ts[i], lin)
 
@@ -269,7 +270,7 @@ def test_tracking_rollout_open_and_closed_loop() -> None:
 def test_hcc_iter_plugin_settings_and_policy() -> None:
     with pytest.raises(UsageError, match="base 'nope' is not one of hcc, hcc-sf, hcc-fast"):
         HCCIter(base="nope")
-    with pytest.raises(UsageError, match="no setting 'foo'"):
+    with pytest.raises(UsageError, match="unknown setting 'foo'"):
         HCCIter(foo=1)
     with pytest.raises(UsageError, match="contradicts"):
         HCCIter(curvature=True, correction="empirical")
@@ -280,10 +281,10 @@ def test_hcc_iter_plugin_settings_and_policy() -> None:
     pol = HCCIter(samples=100, iterations=2).prepare(sc, make_solver("clarabel"))
     assert pol.status == "ok", pol.message
     assert set(pol.predictions) == {t.name for t in sc.stack.tasks}
-    info = pol.info
+    info = pol.report.details["iteration"]
     assert info["iterations"] in (1, 2) and 0 <= info["chosen"] < info["iterations"]
     assert len(info["promise_per_iteration"]) == info["iterations"]
-    assert info["base"] == "hcc-fast"
+    assert info["base"] == "hcc-fast" and pol.report.formulation == "hcc-iter" and pol.report.levels
 
 
 def test_report_cell_and_render(tmp_path) -> None:

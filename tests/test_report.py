@@ -232,7 +232,8 @@ def test_cell_diagnostics_for_export(sweep):
     hcc = next(c for c in _cells(sweep) if c["label"] == "hcc[clarabel]")
     flat = cell_diagnostics(hcc)
     assert list(flat)[0].startswith("sdp.ee.")  # priority order, not the store's sorted keys
-    assert flat["sdp.cart.iterations"] == hcc["info"]["tasks"]["cart"]["iterations"]
+    levels = {lv["name"]: lv for lv in hcc["info"]["levels"]}  # the typed solve report
+    assert flat["sdp.cart.iterations"] == levels["cart"]["iterations"]
     assert all(isinstance(v, str | int | float | bool) for v in flat.values())
 
 

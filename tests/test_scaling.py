@@ -44,25 +44,25 @@ def test_fit_without_residual_freedom_has_no_interval():
 
 def test_history_size_estimate_equals_the_built_sdp():
     """The skip rule's estimate (variables, largest PSD block) equals the task-1 SDP the history code builds."""
-    from hccbench.hcc import sdp
-    from hccbench.hcc.lifting import build_model
+    from hccbench.hcc import build
+    from hccbench.hcc.history import assembly
+    from hccbench.hcc.history.data import level_blocks, make_data
+    from hccbench.hcc.history.lifting import build_model
+    from hccbench.hcc.history.loop import ClosedLoop
     from hccbench.scenario import build_scenario
 
     for name, N in (("dipc_paper", 7), ("ur5_reach", 4)):
         stack = scaling.derive_stack(resolve_task(name), 1).with_overrides(horizon=N)
-        sc = build_scenario(stack)
-        model = build_model(sc)
-        opts = sdp.resolve_options(stack, None)
-        chance = sdp.chance_setup(stack, opts)
-        tm, spec = model.tasks[0], stack.tasks[0]
-        target = sc.terminal_targets()[0]
-        blk = sdp.make_block(tm, spec, 0, "own", opts, chance[0], target, N)
-        base = sdp.ClosedLoop(model.lifted, np.zeros(model.n * N), np.zeros((model.n * N, model.r)), model.mu0)
-        data = sdp.make_data("t", model, base, tm.Z, [blk], spec.Ru, "total")
-        lay = sdp._Layout(data)
-        dims = [c.dim for c in sdp._terminal_piece(blk, data, lay)[0].cones]
+        model = build_model(build.problem(build_scenario(stack)))
+        lv = model.levels[0]
+        blk = level_blocks(model.problem, 0)[0]
+        mu0 = model.model.mu0
+        base = ClosedLoop(model.lifted, np.zeros(model.n * N), np.zeros((model.n * N, model.r)), mu0)
+        data = make_data("t", model, base, lv.Z, [blk], lv.Ru, "total")
+        lay = assembly.Layout(data)
+        dims = [c.dim for c in assembly.terminal_piece(blk, data, lay)[0].cones]
         for t in range(1, N):
-            dims += [c.dim for c in sdp._chance_piece(blk, t, data, lay)[0].cones]
+            dims += [c.dim for c in assembly.chance_piece(blk, t, data, lay)[0].cones]
         est = scaling.stack_history_size(stack, N)
         assert est["n_vars"] == lay.t0, name
         assert est["largest_psd"] == max(dims), name

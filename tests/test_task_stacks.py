@@ -18,8 +18,8 @@ import pytest
 
 from hccbench import registry
 from hccbench.evaluate import evaluate
-from hccbench.scenario import build_scenario
-from hccbench.taskfile import floor_ratios, load_task_file, noise_floors, resolve_task
+from hccbench.scenario import build_scenario, floor_ratios, noise_floors
+from hccbench.taskfile import load_task_file, resolve_task
 
 TASK_DIR = os.path.join(os.path.dirname(__file__), os.pardir, "tasks")
 FILES = sorted(f for f in glob.glob(os.path.join(TASK_DIR, "*.toml")) if not f.endswith("pyproject.toml"))
@@ -36,12 +36,12 @@ def test_every_task_file_is_registered():
 @pytest.mark.parametrize("path", FILES, ids=lambda p: os.path.basename(p))
 def test_task_file_loads_and_respects_noise_floors(path):
     stack = load_task_file(path)
-    robot = registry.load("robots", stack.robot)()
-    margin = stack.hcc["margin"] if stack.hcc["preserve"] else 1.0
-    for task, floor in zip(stack.tasks, noise_floors(stack, robot), strict=True):
+    margin = stack.hcc.terminal_factor
+    sc = build_scenario(stack)
+    for task, floor in zip(stack.tasks, noise_floors(sc), strict=True):
         # the bound the SDP is asked to meet (with the margin) must lie above the uncontrollable floor
         assert np.linalg.eigvalsh(margin * task.sigma_d - floor).min() > 0, task.name
-    for task, ratio in zip(stack.tasks, floor_ratios(stack, robot), strict=True):
+    for task, ratio in zip(stack.tasks, floor_ratios(sc), strict=True):
         assert ratio >= FLOOR_RATIO, f"{stack.name} {task.name}: Σ^d only {ratio:.3f} x its noise floor"
 
 
@@ -89,8 +89,9 @@ def test_unreachable_bound_below_floor_is_rejected(tmp_path):
     p.write_text(bad, encoding="utf-8")
     from hccbench.errors import TaskFileError
 
+    stack = load_task_file(str(p))  # loading runs no rollout: the floors are checked with the scenario's reference
     with pytest.raises(TaskFileError) as exc:
-        load_task_file(str(p))
+        build_scenario(stack)
     msg = str(exc.value)
     assert "task[0].sigma_d" in msg and "noise floor" in msg and "\n" not in msg
 

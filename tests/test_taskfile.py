@@ -18,6 +18,7 @@ import numpy as np
 import pytest
 
 from hccbench.errors import TaskFileError, UsageError
+from hccbench.scenario import build_scenario
 from hccbench.taskfile import SCHEMA, TaskStack, load_task_file, resolve_task
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -225,7 +226,8 @@ def test_dipc_paper_matches_the_paper() -> None:
     assert ee.eta == cart.eta == 0.99 and ee.eps is None and cart.eps is None
     assert (stack.kp, stack.kd, stack.damping) == (16.0, 8.0, (1e-4, 0.2))
     assert stack.hcc == {
-        "prestabilize": True, "margin": 0.95, "preserve": True, "hierarchy": "auto", "chance": "lmax",
+        "prestabilize": True, "margin": 0.95, "chance_margin": None, "preserve": True, "hierarchy": "auto",
+        "chance": "lmax",
         "chance_state": "full", "terminal_chance": False, "execution": "reconstruction",
         "target": "reference",
     }
@@ -283,7 +285,7 @@ def test_orientation_task_starts_at_zero(tmp_path: Path) -> None:
     q1 = robot.q_default + 0.2
     moved = re.sub(r"^q_mean = .*$", f"q_mean = {q1.tolist()}", src, count=1, flags=re.MULTILINE)
     for text, q0 in ((src, robot.q_default), (moved, q1)):
-        stack = load_task_file(_write(tmp_path, text), check_floor=False)
+        stack = load_task_file(_write(tmp_path, text))  # loading checks no floor (build_scenario does)
         tool = next(t for t in stack.tasks if t.map.kind == "orientation")
         assert tool.map.axes == (0, 1) and tool.dim == 2
         R0 = robot.frame_rotation(q0, "ee")
@@ -297,8 +299,9 @@ def test_actuator_floor_is_checked_on_one_line(tmp_path: Path) -> None:
     src = _edit(PAPER_SRC, 'mode = "intensity"', 'mode = "intensity"\nmodel = "actuator"')
     ok = load_task_file(_write(tmp_path, src))  # (N·m)²·s: the paper's W as a torque noise is far above its floor
     assert ok.noise_model == "actuator"
+    build_scenario(ok)  # the one floor check, with the scenario's reference: passes
     bad = _edit(src, "W = [0.03, 0.03, 0.03]", "W = [1e6, 1e6, 1e6]")
     with pytest.raises(TaskFileError) as exc:
-        load_task_file(_write(tmp_path, bad))
+        build_scenario(load_task_file(_write(tmp_path, bad)))
     msg = str(exc.value)
     assert "\n" not in msg and "noise floor" in msg and "actuator noise" in msg and "task[" in msg, msg

@@ -57,9 +57,11 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import qpsolvers
+import scipy.sparse as sp
 
 from hccbench.controller import Controller, Policy
 from hccbench.errors import UsageError
+from hccbench.settings import nonnegative, option, positive
 from hccbench.sim import BatchPolicy
 
 if TYPE_CHECKING:
@@ -192,8 +194,6 @@ def _solve(
     """One QP ``min ½xᵀPx + qᵀx s.t. Gx ≤ h, Ax = b`` through ``qpsolvers.solve_qp``; None on any failure."""
     solve_qp = qpsolvers.solve_qp
     if sparse:
-        import scipy.sparse as sp
-
         P, G, A = (None if X is None else sp.csc_matrix(X) for X in (P, G, A))  # type: ignore[assignment]
     try:
         if sparse:
@@ -461,41 +461,46 @@ class HQPPolicy(BatchPolicy):
         return U
 
 
+@dataclass(frozen=True)
+class HQPSettings:
+    """Settings of ``hqp`` (None: the stack's ``[osc]`` gains and ``[hqp]`` values)."""
+
+    qp_solver: str = option("daqp", "qpsolvers back-end", kind="str")
+    rho: float = option(DEFAULT_RHO, "regulariser weight on ‖z‖²", kind="float", check=positive, what="a number > 0")
+    kp: float | None = option(None, "task proportional gain (1/s²)", kind="float", check=positive,
+                              what="a positive number")  # fmt: skip
+    kd: float | None = option(None, "task derivative gain (1/s)", kind="float", check=positive,
+                              what="a positive number")  # fmt: skip
+    qp_options: dict[str, Any] = option({}, "back-end keyword arguments", kind="table",
+                                        what="a table of solver options")  # fmt: skip
+    rank_tol: float = option(DEFAULT_RANK_TOL, "relative rank tolerance of the accumulated equalities",
+                             kind="float", check=positive, what="a positive number")  # fmt: skip
+    damping: tuple[float, ...] | None = option(
+        None, "damping λ_k per level (one per task)", kind="floats", check=lambda v: all(x >= 0 for x in v),
+        what="a list of numbers >= 0 (one per task)",
+    )  # fmt: skip
+    formulation: str = option("auto", "null-space or equality form of the levels", kind="str", choices=FORMULATIONS)
+    null_damping: float | None = option(None, "K_v of the final null-space level (1/s)", kind="float",
+                                        check=nonnegative, what="a number >= 0")  # fmt: skip
+
+
 class HQP(Controller):
     """Strict hierarchical QP per control step on ``z = (q̈, τ)`` tracking the OSC's spline references.
 
-    Settings: ``qp_solver`` (qpsolvers back-end, default ``"daqp"``), ``rho`` (regulariser, default 1e-6),
-    ``kp``, ``kd`` (default: the stack's OSC gains), ``qp_options`` (dict of back-end keyword arguments),
-    ``rank_tol`` (relative rank tolerance of the accumulated equalities, default 1e-9), ``damping`` (list of
-    ``λ_k`` per level, default: the stack's ``[hqp] damping``, else all 0: the plain strict HQP; see
-    :func:`hqp_step`), ``formulation``
-    (``"auto"``, default, ``"nullspace"`` or ``"equality"``; see :func:`hqp_step`), ``null_damping`` (K_v in
-    1/s of the final null-space level ``q̈ = −K_v q̇``, added when the stacked task dimension is below n;
-    default 0: the residual null space is held at zero acceleration).
+    Settings: :class:`HQPSettings` (``qp_solver``, ``rho``, ``kp``/``kd`` (default: the stack's OSC gains),
+    ``qp_options``, ``rank_tol``, ``damping`` (default: the stack's ``[hqp] damping``, else the strict HQP; see
+    :func:`hqp_step`), ``formulation`` (see :func:`hqp_step`), ``null_damping`` (K_v in 1/s of the final
+    null-space level ``q̈ = −K_v q̇``, added when the stacked task dimension is below n; default: the stack's)).
     """
 
     name = "hqp"
     description = "Hierarchical QP per control step (Escande/Mansard), torque and joint-limit bounds"
     uses_sdp = False
+    settings_type = HQPSettings
 
     def __init__(self, **settings: Any):
         super().__init__(**settings)
-        check_qp_solver(str(settings.get("qp_solver", "daqp")))
-        rho = settings.get("rho", DEFAULT_RHO)
-        if isinstance(rho, bool) or not isinstance(rho, int | float) or not rho > 0:
-            raise UsageError(f"hqp setting rho must be a number > 0, got {rho!r}")
-        opts = settings.get("qp_options") or {}
-        if not isinstance(opts, dict):
-            raise UsageError(f"hqp setting qp_options must be a table of solver options, got {opts!r}")
-        form = settings.get("formulation", "auto")
-        if form not in FORMULATIONS:
-            raise UsageError(f"hqp setting formulation '{form}' is unknown (valid: {', '.join(FORMULATIONS)})")
-        damp = settings.get("damping")
-        if damp is not None and (
-            not isinstance(damp, list | tuple)
-            or not all(isinstance(x, int | float) and not isinstance(x, bool) and x >= 0 for x in damp)
-        ):
-            raise UsageError(f"hqp setting damping must be a list of numbers >= 0 (one per task), got {damp}")
+        check_qp_solver(self.config.qp_solver)
 
     def make_policy(self, scenario: Scenario) -> HQPPolicy:
         """The HQP policy with the stack's gains (settings may override them).
@@ -503,24 +508,23 @@ class HQP(Controller):
         Raises:
             UsageError: A ``damping`` list whose length is not the number of tasks.
         """
-        st = scenario.stack
-        s: dict[str, Any] = self.settings
-        damp = s.get("damping", st.hqp_damping)
+        st, s = scenario.stack, self.config
+        damp = st.hqp_damping if s.damping is None else s.damping
         if damp is not None and len(damp) != len(st.tasks):
             raise UsageError(
                 f"hqp setting damping has {len(damp)} entries; stack '{st.name}' has {len(st.tasks)} tasks"
             )
         return HQPPolicy(
             scenario,
-            float(s.get("kp", st.kp)),
-            float(s.get("kd", st.kd)),
-            str(s.get("qp_solver", "daqp")),
-            float(s.get("rho", DEFAULT_RHO)),
-            dict(s.get("qp_options") or {}) or None,
-            float(s.get("rank_tol", DEFAULT_RANK_TOL)),
+            float(st.kp if s.kp is None else s.kp),
+            float(st.kd if s.kd is None else s.kd),
+            s.qp_solver,
+            float(s.rho),
+            dict(s.qp_options) or None,
+            float(s.rank_tol),
             None if damp is None else tuple(float(x) for x in damp),
-            str(s.get("formulation", "auto")),
-            float(s.get("null_damping", st.hqp_null_damping)),
+            s.formulation,
+            float(st.hqp_null_damping if s.null_damping is None else s.null_damping),
         )
 
     def prepare(self, scenario: Scenario, solver: SDPSolver | None = None) -> Policy:

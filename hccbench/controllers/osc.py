@@ -1,116 +1,41 @@
-"""Prioritised, dynamically consistent Operational Space Control (docs/method.md 6.2).
+"""``osc``: prioritised, dynamically consistent Operational Space Control (docs/method.md 6.2).
 
-Desired task accelerations ``a_k = ϑ̈ref + K_d(ϑ̇ref − J_k q̇) + K_p(ϑref − g_k(q))``; with ``N_{<1} = I``,
-``τ = 0``::
-
-    J_{k|} = J_k N_{<k};  Λ_{k|} = (J_{k|} M^{-1} J_{k|}ᵀ)^{-1}_{λ_k}
-    F_k = Λ_{k|}(a_k − J̇_k q̇ − J_k M^{-1}(τ − b));  τ ← τ + J_{k|}ᵀ F_k
-    N_{<k+1} = N_{<k} − J̄_{k|} J_{k|},  J̄_{k|} = M^{-1} J_{k|}ᵀ Λ_{k|}
-
-then ``τ ← τ + N_{<m+1}ᵀ(b − K_q q̇)`` (the ``b`` term only when the stacked task dimension is below n):
-bias compensation and optional damping in the remaining null space
-(an addition to docs/method.md 6.2, which leaves a redundant arm's null space in free fall; see ``osc_torque``).
-``(A)^{-1}_λ = (A² + λ²I)^{-1} A`` is the damped inverse.
-Without damping and with a full-rank stacked Jacobian this gives ``ϑ̈_k = a_k`` for every task.
+The OSC law itself (:func:`hccbench.reference.osc_torque`) is the core's: its noise-free rollout is every
+comparison's reference (:mod:`hccbench.reference`). This plugin runs it with noise, with the stack's ``[osc]``
+gains unless the settings override them.
 """
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING, Any
-
-import numpy as np
+from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 from hccbench.controller import Controller, Policy
-from hccbench.sim import BatchPolicy
+from hccbench.reference import OSCPolicy, damped_inverse, osc_torque
+from hccbench.settings import nonnegative, option, positive
 
 if TYPE_CHECKING:
     from hccbench.conic import SDPSolver
     from hccbench.scenario import Scenario
 
-
-def damped_inverse(A: np.ndarray, lam: float) -> np.ndarray:
-    """``(A² + λ² I)^{-1} A`` for a symmetric PSD ``A`` (the exact inverse when λ = 0 and A is PD)."""
-    if lam == 0.0:
-        return np.linalg.pinv(A, hermitian=True)
-    return np.linalg.solve(A @ A + lam**2 * np.eye(A.shape[0]), A)
+__all__ = ["OSC", "OSCPolicy", "OSCSettings", "damped_inverse", "osc_torque"]
 
 
-def osc_torque(
-    M: np.ndarray,
-    b: np.ndarray,
-    v: np.ndarray,
-    Js: list[np.ndarray],
-    drifts: list[np.ndarray],
-    accels: list[np.ndarray],
-    damping: tuple[float, ...] | list[float],
-    posture_damping: float = 0.0,
-    Minv: np.ndarray | None = None,
-) -> np.ndarray:
-    """Prioritised OSC torque (docs/method.md 6.2) for one state.
+@dataclass(frozen=True)
+class OSCSettings:
+    """Settings of ``osc`` (None: the stack's ``[osc]`` value)."""
 
-    Args:
-        M: Inertia (n, n).
-        b: Bias torques (n,).
-        v: Joint velocity (n,).
-        Js: Task Jacobians, priority order.
-        drifts: ``J̇_k q̇`` per task.
-        accels: Desired task accelerations ``a_k``.
-        damping: ``λ_k`` per task.
-        posture_damping: ``K_q`` of the null-space joint damping.
-        Minv: ``M^{-1}`` if already known.
-
-    Returns:
-        Torque (n,), N·m.
-    """
-    n = M.shape[0]
-    Mi = np.linalg.inv(M) if Minv is None else Minv
-    Nc = np.eye(n)
-    tau = np.zeros(n)
-    for J, dJv, a, lam in zip(Js, drifts, accels, damping, strict=True):
-        Jk = J @ Nc
-        Lam = damped_inverse(Jk @ Mi @ Jk.T, lam)
-        F = Lam @ (a - dJv - J @ Mi @ (tau - b))
-        tau = tau + Jk.T @ F
-        Jbar = Mi @ Jk.T @ Lam
-        Nc = Nc - Jbar @ Jk
-    # Bias compensation (and optional damping) in the remaining null space. docs/method.md 6.2 starts from τ = 0
-    # and compensates b only through the task-space terms, which leaves the null space of a redundant arm in
-    # free fall under gravity; adding N_{<m+1}ᵀ b is what OSC users do and changes no task acceleration
-    # (J_k M^{-1} N_{<m+1}ᵀ = 0). It is applied only when the stacked task dimension is below n, so a
-    # square stack such as the DIPC's keeps docs/method.md's torque exactly.
-    if sum(J.shape[0] for J in Js) < n:  # a residual null space exists (redundant robot)
-        tau = tau + Nc.T @ b
-    if posture_damping > 0.0:
-        tau = tau + Nc.T @ (-posture_damping * v)
-    return tau
-
-
-class OSCPolicy(BatchPolicy):
-    """OSC run sample by sample (Pinocchio kinematics per sample)."""
-
-    def __init__(self, scenario: Scenario, kp: float, kd: float, damping: tuple[float, ...], kq: float):
-        self.sc, self.kp, self.kd, self.damping, self.kq = scenario, kp, kd, damping, kq
-
-    def torque(self, k: int, x: np.ndarray) -> np.ndarray:
-        """OSC torque for one state at stage ``k``."""
-        sc = self.sc
-        robot, n = sc.robot, sc.robot.n
-        q, v = x[:n], x[n:]
-        quant = robot.task_quantities(q, v, [t.map for t in sc.stack.tasks])
-        t = k * sc.stack.dt
-        Js, drifts, accs = [], [], []
-        for (g, J, dJv), ref in zip(quant, sc.refs, strict=True):
-            pr, vr, ar = ref(t)
-            accs.append(ar + self.kd * (vr - J @ v) + self.kp * (pr - g))
-            Js.append(J)
-            drifts.append(dJv)
-        M = robot.mass_matrix(q)
-        b = robot.bias(q, v)
-        return osc_torque(M, b, v, Js, drifts, accs, self.damping, self.kq)
-
-    def act(self, k: int, X: np.ndarray) -> np.ndarray:
-        """Torques for a batch of states."""
-        return np.stack([self.torque(k, x) for x in X])
+    kp: float | None = option(None, "task proportional gain K_p (1/s²)", kind="float", check=positive,
+                              what="a positive number")  # fmt: skip
+    kd: float | None = option(None, "task derivative gain K_d (1/s)", kind="float", check=positive,
+                              what="a positive number")  # fmt: skip
+    damping: tuple[float, ...] | None = option(
+        None, "damped-inverse λ per task", kind="floats", check=lambda v: all(x >= 0 for x in v),
+        what="a list of numbers >= 0",
+    )  # fmt: skip
+    posture_damping: float | None = option(
+        None, "null-space joint damping K_q (N·m·s/rad)", kind="float", check=nonnegative, what="a number >= 0"
+    )
 
 
 class OSC(Controller):
@@ -119,17 +44,20 @@ class OSC(Controller):
     name = "osc"
     description = "Prioritised dynamically consistent operational space control (Khatib/Sentis)"
     uses_sdp = False
+    settings_type = OSCSettings
 
     def make_policy(self, scenario: Scenario) -> OSCPolicy:
-        """The OSC policy with the stack's gains (settings may override ``kp``, ``kd``, ``damping``)."""
-        st = scenario.stack
-        s: dict[str, Any] = self.settings
+        """The OSC policy with the stack's gains (settings may override ``kp``, ``kd``, ``damping``, ...)."""
+        st, s = scenario.stack, self.config
         return OSCPolicy(
-            scenario,
-            float(s.get("kp", st.kp)),
-            float(s.get("kd", st.kd)),
-            tuple(s.get("damping", st.damping)),
-            float(s.get("posture_damping", st.posture_damping)),
+            scenario.robot,
+            [t.map for t in st.tasks],
+            scenario.refs,
+            st.dt,
+            float(st.kp if s.kp is None else s.kp),
+            float(st.kd if s.kd is None else s.kd),
+            tuple(st.damping if s.damping is None else s.damping),
+            float(st.posture_damping if s.posture_damping is None else s.posture_damping),
         )
 
     def prepare(self, scenario: Scenario, solver: SDPSolver | None = None) -> Policy:

@@ -27,11 +27,3 @@ def nullspace_basis(J_higher: np.ndarray | None, Minv: np.ndarray, rcond: float 
         return np.eye(n)
     return sla.null_space(J_higher @ Minv, rcond=rcond)
 
-
-def dc_projector(J: np.ndarray, Minv: np.ndarray) -> np.ndarray:
-    """Dynamically consistent null-space projector ``N = I − J̄ J``, ``J̄ = M^{-1}Jᵀ(J M^{-1} Jᵀ)^+`` (S-7).
-
-    ``N M^{-1} = M^{-1} Nᵀ`` holds with this inverse (not with the Moore–Penrose one, erratum E16).
-    """
-    Jbar = Minv @ J.T @ np.linalg.pinv(J @ Minv @ J.T, hermitian=True)
-    return np.eye(Minv.shape[0]) - Jbar @ J

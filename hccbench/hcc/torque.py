@@ -1,4 +1,4 @@
-"""Torque limits as input chance constraints (issue 7), shared by ``hcc`` and ``hcc-sf``.
+"""Torque limits as input chance constraints (issue 7), shared by every HCC formulation.
 
 Requirement, per stage ``τ`` and joint ``j`` with a finite bound ``u_max,j``::
 
@@ -21,8 +21,8 @@ Levels. The constraint is charged to every level on the *total* torque of the le
 ones fixed), so that level ``i`` keeps (preserves) what the levels above it met. To keep the zero policy of a
 lower level strictly inside what the level above left (docs/method.md 3.5, the same reason as the 0.95 margin of
 the terminal and chance bounds), level ``i`` of ``m`` (0-based) imposes only the fraction
-``κ_i = margin^{m−1−i}`` of the stochastic room: ``z σ ≤ κ_i (u_max − |μ|)``; the last level uses ``κ = 1``,
-i.e. (T-1) exactly, and so does every level without preservation.
+``κ_i = margin^{m−1−i}`` of the stochastic room (:func:`hccbench.hcc.bounds.row_share`): ``z σ ≤ κ_i (u_max − |μ|)``;
+the last level uses ``κ = 1``, i.e. (T-1) exactly, and so does every level without preservation.
 
 A stage whose mean torque (the reference torque plus the fixed higher-level means) already reaches the
 bound, ``|μ| ≥ u_max``, is infeasible for every policy with ``σ > 0``: :func:`reference_violation` names the
@@ -32,13 +32,10 @@ joint and the stage.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 from scipy import stats
-
-if TYPE_CHECKING:
-    from hccbench.scenario import Scenario
 
 FORM = "two-sided conservative: |mu| + z sigma <= u_max, z = Phi^-1(1 - (1 - eta)/2)"
 
@@ -63,11 +60,6 @@ def prob_within(mu: np.ndarray, sigma: np.ndarray, u_max: np.ndarray) -> np.ndar
         lo = (-u - mu) / np.where(pos, sigma, 1.0)
         p = 1.0 - stats.norm.sf(hi) - stats.norm.cdf(lo)
     return np.where(pos, np.clip(p, 0.0, 1.0), out)
-
-
-def level_factor(i: int, m: int, margin: float) -> float:
-    """``κ_i = margin^{m−1−i}``: share of the stochastic room ``u_max − |μ|`` level ``i`` (0-based) may use."""
-    return float(margin) ** max(0, m - 1 - i)
 
 
 @dataclass(frozen=True)
@@ -124,18 +116,6 @@ class TorqueLimits:
             "ratio_max_at": {"stage": int(tr), "joint": int(jr)},
             "kept": bool(ratio.max(initial=0.0) <= 1.0 + 1e-6),
         }
-
-
-def from_scenario(scenario: Scenario, u_ref: np.ndarray | None = None) -> TorqueLimits | None:
-    """The scenario's torque chance constraints, or None without limits (or with none finite)."""
-    tl = scenario.torque_limit
-    if tl is None:
-        return None
-    u = np.broadcast_to(np.asarray(tl, dtype=float), (scenario.robot.n,)).copy()
-    if not np.any(np.isfinite(u)):
-        return None
-    ref = scenario.U_ref if u_ref is None else u_ref
-    return TorqueLimits(u, np.asarray(ref, dtype=float).copy(), float(scenario.stack.torque_eta))
 
 
 def reference_violation(lim: TorqueLimits, mean_dev: np.ndarray | None = None, what: str = "") -> str:

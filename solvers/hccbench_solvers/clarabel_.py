@@ -14,19 +14,29 @@ default    1e-8          1e-8      (Clarabel's own defaults)
 high       1e-10         1e-10
 =========  ============  ========
 
-**Retry ladder** (docs/method.md sections 10-11, and measured on the HCC SDPs). When an attempt ends in
-``NumericalError`` or ``InsufficientProgress`` the problem is solved again with, in order (each step on its own,
-skipping settings the caller chose):
+**What Clarabel needs on the HCC problems** lives here, in one place (``ConicProblem.kind``):
 
-1. ``equilibrate_enable = False``: Clarabel's equilibration failed on the preserve-constrained task-2 HCC SDP
-   of the paper scenario with chance constraints (NumericalError / InsufficientProgress); without it every
-   captured instance solved in 0.1-10 s;
-2. ``equilibrate_enable = False`` with ``static_regularization_constant = 1e-7`` (default 1e-8; docs/method.md §11);
-3. ``chordal_decomposition_enable = False`` (only with a PSD cone): docs/method.md §10's remedy, which works but
-   needed more than 7 GB on the N = 30 chance-constrained task 2, hence last.
+* first attempt (:attr:`ClarabelBackend.first_settings`): on a preserve-constrained history SDP (levels i ≥ 2)
+  ``equilibrate_enable = False`` (docs/method-notes.md item 5: its failures are in the equilibration; measured on
+  the DIPC paper scenario, N = 30, chance on: about 2.5 s CPU less for level 2, objectives equal to 1e-6); on a
+  per-stage SDP ``chordal_decomposition_enable = False`` (its cones are small and dense: chordal decomposition
+  has nothing to gain and was measured to stall at "AlmostSolved" on the DIPC, 30 iterations vs 27 to "Solved").
+* **retry ladder** (:meth:`ClarabelBackend.retry_ladder`, docs/method.md sections 10-11, measured on the HCC
+  SDPs), tried in order after an attempt that is not acceptable (each step on its own, skipping settings the
+  caller or the first attempt chose):
 
-The best attempt is returned (ranked optimal > inaccurate > limit > error); iterations and solve times are
-summed over the attempts and the message records the ladder, e.g.
+  1. ``equilibrate_enable = False``: Clarabel's equilibration failed on the preserve-constrained task-2 HCC SDP
+     of the paper scenario with chance constraints (NumericalError / InsufficientProgress); without it every
+     captured instance solved in 0.1-10 s;
+  2. ``equilibrate_enable = False`` with ``static_regularization_constant = 1e-7`` (default 1e-8;
+     docs/method.md §11);
+  3. ``chordal_decomposition_enable = False`` (only with a PSD cone): docs/method.md §10's remedy, which works
+     but needed more than 7 GB on the N = 30 chance-constrained task 2, hence last;
+  4. per-stage SDPs only: ``static_regularization_constant = 1e-7`` with the first attempt's chordal setting,
+     then with chordal decomposition on (the per-stage formulation's retries, docs/method.md §11).
+
+:func:`hccbench.conic.solve_and_verify` walks the ladder (one ladder: the formulations add none) and returns
+the best attempt; iterations and solve times are summed and the message records the ladder, e.g.
 ``"retry ladder: NumericalError [defaults] -> Solved [chordal_decomposition_enable=False]"``. A time limit
 bounds the whole ladder (each retry gets the time that is left).
 """
@@ -50,19 +60,7 @@ ACCURACY: dict[str, dict[str, float]] = {
     "high": {"tol_gap_abs": 1e-10, "tol_gap_rel": 1e-10, "tol_feas": 1e-10},
 }
 MAX_ITER = 500
-# native statuses that trigger the retry ladder
-RETRY_ON: frozenset[str] = frozenset({"NumericalError", "InsufficientProgress"})
 STRONG_STATIC_REG = 1e-7
-
-_RANK = {
-    conic.OPTIMAL: 0,
-    conic.INFEASIBLE: 0,
-    conic.UNBOUNDED: 0,
-    conic.INACCURATE: 1,
-    conic.TIME_LIMIT: 2,
-    conic.ITERATION_LIMIT: 2,
-    conic.NUMERICAL_ERROR: 3,
-}
 
 
 def accuracy_settings(accuracy: str) -> dict[str, float]:
@@ -128,10 +126,25 @@ class ClarabelBackend(SDPSolver):
         "InsufficientProgress": conic.INACCURATE,
     }
 
+    first_settings: ClassVar[dict[str, dict[str, Any]]] = {
+        conic.HISTORY_PRESERVE: {"equilibrate_enable": False},
+        conic.PER_STAGE: {"chordal_decomposition_enable": False},
+    }
+
     def __init__(self, option: str | None = None, **settings: Any):
         """Args: option: must be None; settings: Clarabel settings (win over the level)."""
         reject_option(self.name, option)
         super().__init__(option, **settings)
+
+    def retry_ladder(self, problem: ConicProblem) -> list[tuple[str, dict[str, Any]]]:
+        """The setting changes tried after an attempt that is not acceptable (module docstring)."""
+        ladder = retry_ladder(problem, self.settings)
+        if problem.kind == conic.PER_STAGE:
+            reg = {"static_regularization_constant": STRONG_STATIC_REG}
+            for extra in (reg, {"chordal_decomposition_enable": True, **reg}):
+                if not any(e == extra for _, e in ladder):
+                    ladder.append((", ".join(f"{k}={v}" for k, v in extra.items()), extra))
+        return ladder
 
     def version(self) -> str:
         """Clarabel version."""
@@ -205,35 +218,13 @@ class ClarabelBackend(SDPSolver):
         time_limit: float | None = None,
         warm_start: dict[str, np.ndarray] | None = None,
     ) -> SDPResult:
-        """Solve with Clarabel, walking the retry ladder on NumericalError / InsufficientProgress.
+        """One Clarabel solve (the retry ladder is walked by :func:`hccbench.conic.solve_and_verify`).
 
         Args:
             problem: Conic program (canonical layout = Clarabel's).
             accuracy: ``low`` | ``default`` | ``high`` (see :data:`ACCURACY`).
-            time_limit: Seconds for the whole ladder (None: none).
+            time_limit: Seconds (None: none).
             warm_start: Ignored (Clarabel has no warm start).
         """
         accuracy_settings(accuracy)  # validate before any work
-        t_start = time.perf_counter()
-        best, native = self._attempt(problem, accuracy, time_limit, {})
-        if native not in RETRY_ON:
-            return best
-        log = [f"{native} [defaults]"]
-        total_iter, total_setup, total_solve = best.iterations, best.setup_time, best.solve_time
-        for label, extra in retry_ladder(problem, self.settings):
-            left = None if time_limit is None else time_limit - (time.perf_counter() - t_start)
-            if left is not None and left <= 0:
-                log.append("time limit reached, ladder stopped")
-                break
-            res, native = self._attempt(problem, accuracy, left, extra)
-            log.append(f"{native} [{label}]")
-            total_iter += res.iterations
-            total_setup += res.setup_time
-            total_solve += res.solve_time
-            if _RANK[res.status] < _RANK[best.status]:
-                best = res
-            if native not in RETRY_ON:
-                break
-        best.iterations, best.setup_time, best.solve_time = total_iter, total_setup, total_solve
-        best.message = "retry ladder: " + " -> ".join(log)
-        return best
+        return self._attempt(problem, accuracy, time_limit, {})[0]

@@ -34,6 +34,9 @@ import pytest
 
 from hccbench import provenance, registry
 from hccbench.conic import make_solver
+from hccbench.hcc import build
+from hccbench.hcc.history.lifting import build_model
+from hccbench.hcc.report import SolveReport
 
 DEFAULT_FORMULATION = "hcc-fast"  # hccbench.suites: the fastest at equal cost (this benchmark's measurement)
 BACKENDS = ("clarabel", "scs", "cvxpy:CLARABEL", "cvxpy:SCS")
@@ -70,49 +73,31 @@ def versions() -> dict[str, str]:
 def _model_time(formulation: str, sc) -> float:
     """Seconds of the formulation's model build alone (linearisation; lifting for hcc)."""
     t = time.perf_counter()
+    problem = build.problem(sc)
     if formulation == "hcc":
-        from hccbench.hcc.lifting import build_model
-
-        build_model(sc)
-    else:
-        from hccbench.hcc import sf
-
-        sf.linear_model(sc)
+        build_model(problem)
     return time.perf_counter() - t
 
 
 def split(formulation: str, info: dict) -> dict:
-    """Per-task set-up and solve seconds, iterations and statuses from a Policy.info."""
+    """Per-task set-up and solve seconds, iterations and statuses from a Policy.info (a solve report)."""
+    rep = SolveReport.from_json(info)
     tasks = []
-    if formulation == "hcc":
-        for name, t in (info.get("tasks") or {}).items():
-            wall, solve = float(t.get("wall_time", 0.0)), float(t.get("solve_time", 0.0))
-            tasks.append(
-                {
-                    "task": name,
-                    "setup_time": wall - solve,
-                    "solve_time": solve,
-                    "iterations": t.get("iterations"),
-                    "status": t.get("status"),
-                    "cg_rounds": t.get("cg_rounds"),
-                    "objective": t.get("objective"),
-                }
-            )
-    else:
-        for t in info.get("tasks") or []:
-            tasks.append(
-                {
-                    "task": t.get("name"),
-                    "setup_time": float(t.get("build_time", 0.0)) + float(t.get("solver_setup_time", 0.0)),
-                    "solve_time": float(t.get("solve_time", 0.0)),
-                    "iterations": t.get("iterations"),
-                    "status": t.get("solver_status"),
-                    "method": t.get("method", "sdp"),
-                    "evaluations": (t.get("dual") or {}).get("evaluations"),
-                    "objective": t.get("exact_cost"),
-                    "dual_gap": t.get("dual_gap"),
-                }
-            )
+    for lv in rep.levels if rep is not None else []:
+        tasks.append(
+            {
+                "task": lv.name,
+                "setup_time": lv.build_time + lv.setup_time,
+                "solve_time": lv.solve_time,
+                "iterations": lv.iterations,
+                "status": lv.solver_status,
+                "method": lv.method,
+                "cg_rounds": lv.details.get("cg_rounds"),
+                "evaluations": (lv.details.get("dual") or {}).get("evaluations"),
+                "objective": lv.objective if formulation == "hcc" else lv.checks.get("exact_cost"),
+                "dual_gap": lv.certificates.get("dual_gap"),
+            }
+        )
     return {
         "tasks": tasks,
         "solve_time": sum(t["solve_time"] for t in tasks),

@@ -42,28 +42,40 @@ ratio. Every iterate keeps its rollouts on the iteration bank, so that the repor
 
 from __future__ import annotations
 
+import hashlib
+import json
 import math
 import time
+from collections.abc import Mapping
 from dataclasses import dataclass, field, replace
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from hccbench import registry
 from hccbench.controller import TaskPrediction
 from hccbench.errors import UsageError
-from hccbench.hcc.chi import chance_radii
+from hccbench.hcc import build
+from hccbench.hcc.chance import stack_specs
+from hccbench.hcc.config import EXECUTIONS
+from hccbench.hcc.config import chance_stages as hcc_chance_stages
 from hccbench.hcc.curvature import second_order_cov_term, second_order_mean_shift, task_hessians, tightened_bound
+from hccbench.hcc.history.lifting import build_model
+from hccbench.hcc.history.stack import HistoryOptions, solution_report, solve_stack
+from hccbench.hcc.report import SolveReport
+from hccbench.hcc.riccati import propagate, tvlqr_gain
 from hccbench.metrics import largest_generalized_eig, unbiased_covariance
+from hccbench.policies import HistoryPolicy, StateFeedbackPolicy
+from hccbench.robot import TaskMapSpec
 from hccbench.sim import BatchPolicy, Plant, Rollouts, linearize, rollout
+from hccbench.taskfile import TaskSpec
 
 if TYPE_CHECKING:
     from hccbench.conic import SDPSolver
     from hccbench.scenario import Scenario
-    from hccbench.taskfile import TaskSpec
 
 BASES = ("hcc", "hcc-sf", "hcc-fast")
 CORRECTIONS = ("none", "empirical", "curvature")
-EXECUTIONS = ("reconstruction", "markov")
 TERMINAL_CHANCE = ("stack", "on", "off", "auto")
 ITERATION_SEED = 7_919_000  # default seed of the iteration noise bank (evaluation banks use small seeds)
 
@@ -187,8 +199,6 @@ def tracking_gain(plant: Plant, X: np.ndarray, U: np.ndarray) -> np.ndarray:
     noise-free closed loop, i.e. the old linearisation, to round-off. A different stabilising gain projects
     the (dynamically inconsistent) Monte-Carlo mean onto a trajectory of ``F`` near it instead.
     """
-    from hccbench.hcc.prestab import tvlqr_gain
-
     A, B = linearize(plant, X, U)
     return tvlqr_gain(A, B, TRACK_Q, TRACK_R)
 
@@ -208,10 +218,8 @@ def closed_loop_mean(ro: Rollouts) -> tuple[np.ndarray, np.ndarray]:
 
 def base_radii(scenario: Scenario) -> tuple[list[float], list[int], bool]:
     """The scenario's chance radii ``ε_i`` (nested rule), constrained dimensions and whether positions only."""
-    st = scenario.stack
-    pos = st.hcc.get("chance_state", "full") == "position"
-    dims = [t.dim if pos else 2 * t.dim for t in st.tasks]
-    return chance_radii([t.eta for t in st.tasks], dims, [t.eps for t in st.tasks]), dims, pos
+    specs = stack_specs(scenario.stack)
+    return [c.eps for c in specs], [c.dim for c in specs], scenario.stack.hcc.chance_state == "position"
 
 
 @dataclass
@@ -243,11 +251,10 @@ class Measurement:
         return max(vals) if len(vals) == len(self.promise) else math.inf
 
 
-def chance_stages(scenario: Scenario, hcc: dict[str, Any] | None = None) -> list[int]:
+def chance_stages(scenario: Scenario, hcc: Mapping[str, Any] | None = None) -> list[int]:
     """Stages the chance constraints are imposed on: ``1..N−1`` (and ``N`` with ``terminal_chance``)."""
-    N = scenario.N
     h = scenario.stack.hcc if hcc is None else hcc
-    return list(range(1, N)) + ([N] if h.get("terminal_chance", False) else [])
+    return list(hcc_chance_stages(scenario.N, bool(h.get("terminal_chance", False))))
 
 
 def measure(
@@ -313,6 +320,7 @@ class BaseSolution:
         solve_time: Wall seconds of linearisation + SDPs (of the original solve when ``cached``).
         raw: ``hcc`` only: ``(model, HCCSolution)`` (lets a memo re-use the solve for the other execution).
         cached: Whether the solve was taken from a memo (:func:`iterate`'s ``memo``).
+        report: The base formulation's typed report (``info`` is its JSON form).
     """
 
     status: str
@@ -326,6 +334,7 @@ class BaseSolution:
     solve_time: float
     raw: Any = None
     cached: bool = False
+    report: SolveReport | None = None
 
 
 NULL_LEVEL = "null-space"  # name of the residual null-space level
@@ -346,9 +355,6 @@ def null_level_task(scenario: Scenario, q_goal: np.ndarray, weight: float) -> Ta
     ``q_goal`` must be the terminal joint mean the real tasks produce (:func:`solve_base` computes it), so
     that its mean equality (S-10) holds with zero feedforward.
     """
-    from hccbench.robot import TaskMapSpec
-    from hccbench.taskfile import TaskSpec
-
     n = scenario.robot.n
     Ru = scenario.stack.tasks[-1].Ru
     Rx = np.diag(np.concatenate([np.zeros(n), np.full(n, float(weight))]))
@@ -394,33 +400,32 @@ def linearised_scenario(
 
 
 def solve_hcc(sc: Scenario, solver: SDPSolver, execution: str, accuracy: str, time_limit: float | None) -> BaseSolution:
-    """The history-feedback formulation (:func:`hccbench.hcc.sdp.solve_stack`) on ``sc``'s linearisation."""
-    from hccbench.controllers.hcc import HCCPolicy
-    from hccbench.hcc.lifting import build_model
-    from hccbench.hcc.sdp import solve_stack
-
+    """The history-feedback formulation (:func:`hccbench.hcc.history.stack.solve_stack`) on ``sc``'s linearisation."""
     t0 = time.perf_counter()
     try:
-        model = build_model(sc)
-        sol = solve_stack(model, sc.stack, solver, accuracy=accuracy, time_limit=time_limit)
+        model = build_model(build.problem(sc))
+        opts = HistoryOptions(hierarchy=sc.stack.hcc.hierarchy)
+        sol = solve_stack(model, solver, accuracy=accuracy, time_limit=time_limit, options=opts)
     except (np.linalg.LinAlgError, FloatingPointError, ValueError) as exc:
         msg = f"hcc: {type(exc).__name__}: {exc}".splitlines()[0]
         return BaseSolution("numerical_error", msg, None, {}, None, None, None, {}, time.perf_counter() - t0)
     dt = time.perf_counter() - t0
+    rep = solution_report(sol, "hcc", {"execution": execution})
     if not sol.ok:
-        return BaseSolution(sol.status, sol.message, None, {}, None, None, None, dict(sol.info), dt)
+        return BaseSolution(sol.status, sol.message, None, {}, None, None, None, rep.to_json(), dt, report=rep)
     K, _ = sol.markov_gains()
     return BaseSolution(
         "ok",
         "",
-        HCCPolicy(model, sol, execution),
+        HistoryPolicy(model, sol, execution),
         sol.predictions(),
         model.x_ref + sol.state_mean(),
         sol.state_cov(),
         K,
-        dict(sol.info),
+        rep.to_json(),
         dt,
         raw=(model, sol),
+        report=rep,
     )
 
 
@@ -433,10 +438,6 @@ def solve_state_feedback(sc: Scenario, solver: SDPSolver, base: str, settings: d
     prediction is the exact propagation of the returned policy ``δu = v + K δx`` on the same linear model:
     ``m_{τ+1} = (A + BK) m + B v``, ``Σ_{τ+1} = (A + BK) Σ (A + BK)ᵀ + C W Cᵀ``.
     """
-    from hccbench import registry
-    from hccbench.controllers.hcc_sf import StateFeedbackPolicy
-    from hccbench.hcc import sf
-
     t0 = time.perf_counter()
     try:
         pol = registry.load("controllers", base)(hierarchy="state", **settings).prepare(sc, solver)
@@ -444,24 +445,23 @@ def solve_state_feedback(sc: Scenario, solver: SDPSolver, base: str, settings: d
         msg = f"{base}: {type(exc).__name__}: {exc}".splitlines()[0]
         return BaseSolution("numerical_error", msg, None, {}, None, None, None, {}, time.perf_counter() - t0)
     dt = time.perf_counter() - t0
+    rep = pol.report
     if pol.status != "ok" or pol.policy is None:
-        return BaseSolution(pol.status, pol.message, None, {}, None, None, None, dict(pol.info), dt)
+        return BaseSolution(pol.status, pol.message, None, {}, None, None, None, dict(pol.info), dt, report=rep)
     if not isinstance(pol.policy, StateFeedbackPolicy):
         msg = f"{base} returned a {type(pol.policy).__name__}, not a state-feedback policy"
-        return BaseSolution("unsupported", msg, None, {}, None, None, None, dict(pol.info), dt)
+        return BaseSolution("unsupported", msg, None, {}, None, None, None, dict(pol.info), dt, report=rep)
     K, v = np.asarray(pol.policy.K), np.asarray(pol.policy.v)
-    lm = sf.linear_model(sc)
+    lm = build.linear_model(sc)
     F = lm.A + np.einsum("tab,tbc->tac", lm.B, K)
     f = np.einsum("tab,tb->ta", lm.B, v)
-    m, Sig = sf.propagate(F, f, lm.mu0, lm.Sigma0, lm.D)
-    return BaseSolution("ok", "", pol.policy, dict(pol.predictions), sc.X_ref + m, Sig, K, dict(pol.info), dt)
+    m, Sig = propagate(F, f, lm.mu0, lm.Sigma0, lm.D)
+    preds = dict(pol.predictions)
+    return BaseSolution("ok", "", pol.policy, preds, sc.X_ref + m, Sig, K, dict(pol.info), dt, report=rep)
 
 
 def _memo_key(sc: Scenario, s: IterSettings) -> str:
     """Everything a base solve depends on (not the execution: one ``hcc`` SDP serves both realisations)."""
-    import hashlib
-    import json
-
     h = hashlib.sha256()
     h.update(json.dumps([s.base, s.accuracy, s.time_limit, sorted(s.base_settings.items())], default=str).encode())
     h.update(json.dumps(sorted(sc.stack.config().items()), default=str).encode())
@@ -478,9 +478,7 @@ def _solve_once(
         hit = memo[key]
         out = replace(hit, predictions=dict(hit.predictions), info=dict(hit.info), cached=True)
         if s.base == "hcc" and hit.raw is not None:
-            from hccbench.controllers.hcc import HCCPolicy
-
-            out.policy = HCCPolicy(hit.raw[0], hit.raw[1], s.execution)
+            out.policy = HistoryPolicy(hit.raw[0], hit.raw[1], s.execution)
         return out
     if s.base == "hcc":
         out = solve_hcc(sc, solver, s.execution, s.accuracy, s.time_limit)
@@ -535,11 +533,17 @@ def solve_base(
     if lvl.status != "ok":  # the level is an add-on: solve the real tasks alone rather than fail
         plain = _solve_once(sc, solver, s, memo)
         level["message"] = lvl.message
-        return replace(
-            plain, solve_time=plain.solve_time + lvl.solve_time + t_first, info={**plain.info, "null_level": level}
-        )
+        return _with_null_level(plain, level, solve_time=plain.solve_time + lvl.solve_time + t_first)
     preds = {k: v for k, v in lvl.predictions.items() if k != NULL_LEVEL}
-    return replace(lvl, solve_time=lvl.solve_time + t_first, predictions=preds, info={**lvl.info, "null_level": level})
+    return _with_null_level(lvl, level, solve_time=lvl.solve_time + t_first, predictions=preds)
+
+
+def _with_null_level(sol: BaseSolution, level: dict[str, Any], **changes: Any) -> BaseSolution:
+    """A copy of a base solution whose report notes the residual null-space level (``details["null_level"]``)."""
+    if sol.report is None:
+        return replace(sol, info={**sol.info, "null_level": level}, **changes)
+    rep = replace(sol.report, details={**sol.report.details, "null_level": level})
+    return replace(sol, info=rep.to_json(), report=rep, **changes)
 
 
 # ================================================================================================ corrections
