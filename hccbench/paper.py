@@ -143,8 +143,6 @@ def _loadavg() -> list[float] | None:
         return None
 
 
-
-
 # ============================================================================================ Table I cells
 @dataclass
 class Cell:
@@ -288,8 +286,18 @@ def table_cells(
             if col == "OSC w/o" and ours is not None:
                 ci, method = None, "exact (one noise-free run)"
             cells.append(
-                Cell(f"task{task}.{q}{'' if axis is None else '_' + PAPER_AXES[task][axis]}|{col}",
-                     row, col, ours, ci, method or "–", paper, ratio(ours, paper), key, note)
+                Cell(
+                    f"task{task}.{q}{'' if axis is None else '_' + PAPER_AXES[task][axis]}|{col}",
+                    row,
+                    col,
+                    ours,
+                    ci,
+                    method or "–",
+                    paper,
+                    ratio(ours, paper),
+                    key,
+                    note,
+                )
             )
         if "Ratio" in paper_vals:
             rkey = key.replace(".var_", ".var_ratio_")
@@ -299,9 +307,18 @@ def table_cells(
                 ours, ci, method = _value(mcol.get(src, {}), rkey)
                 note = "" if rc == "Ratio" else "extra; paper value is its HCC/OSC ratio"
                 cells.append(
-                    Cell(f"task{task}.ratio_{PAPER_AXES[task][axis or 0]}|{rc}", f"{row} ratio (%)", rc,
-                         ours, ci, method or "–", paper_vals["Ratio"], ratio(ours, paper_vals["Ratio"]),
-                         rkey, note)
+                    Cell(
+                        f"task{task}.ratio_{PAPER_AXES[task][axis or 0]}|{rc}",
+                        f"{row} ratio (%)",
+                        rc,
+                        ours,
+                        ci,
+                        method or "–",
+                        paper_vals["Ratio"],
+                        ratio(ours, paper_vals["Ratio"]),
+                        rkey,
+                        note,
+                    )
                 )
     # SDP rows (HCC w/ = the paper's formulation)
     hinfo = sdp_task_info(by_col.get("HCC w/"))
@@ -313,18 +330,43 @@ def table_cells(
         cost = d.get("objective")
         it = d.get("iterations")
         for q, ours, paper, metric, note in (
-            ("time (s)", wall, p["time_s"], f"info.tasks.{name}.wall_time",
-             "ours: assembly + every constraint-generation solve (back-end setup + solve)"),
-            ("optimal cost", cost, p["cost"], f"info.tasks.{name}.objective",
-             "not comparable: we penalise deviations from the reference, the paper the absolute state (E9)"),
-            ("iterations", it, p["iterations"], f"info.tasks.{name}.iterations",
-             "ours: interior-point iterations summed over constraint-generation rounds; "
-             "the paper does not define its count"),
+            (
+                "time (s)",
+                wall,
+                p["time_s"],
+                f"info.tasks.{name}.wall_time",
+                "ours: assembly + every constraint-generation solve (back-end setup + solve)",
+            ),
+            (
+                "optimal cost",
+                cost,
+                p["cost"],
+                f"info.tasks.{name}.objective",
+                "not comparable: we penalise deviations from the reference, the paper the absolute state (E9)",
+            ),
+            (
+                "iterations",
+                it,
+                p["iterations"],
+                f"info.tasks.{name}.iterations",
+                "ours: interior-point iterations summed over constraint-generation rounds; "
+                "the paper does not define its count",
+            ),
         ):
             v = None if ours is None or not math.isfinite(float(ours)) else float(ours)
             cells.append(
-                Cell(f"sdp{i}.{q.split()[0]}|SDP", f"SDP {_ord(i)} task {q}", "SDP", v, None, "exact (one solve)",
-                     float(paper), ratio(v, paper), metric, note)
+                Cell(
+                    f"sdp{i}.{q.split()[0]}|SDP",
+                    f"SDP {_ord(i)} task {q}",
+                    "SDP",
+                    v,
+                    None,
+                    "exact (one solve)",
+                    float(paper),
+                    ratio(v, paper),
+                    metric,
+                    note,
+                )
             )
     return cells
 
@@ -382,9 +424,7 @@ def linear_vs_mc(scenario: Scenario, run: ControllerRun) -> list[dict[str, Any]]
             "mc_over_sigma_d": None if mc is None else float(largest_generalized_eig(mc, t.sigma_d)),
         }
         try:
-            e["mc_over_pred"] = (
-                None if (pc is None or mc is None) else float(largest_generalized_eig(mc, pc))
-            )
+            e["mc_over_pred"] = None if (pc is None or mc is None) else float(largest_generalized_eig(mc, pc))
         except np.linalg.LinAlgError:
             e["mc_over_pred"] = None
         out.append(e)
@@ -432,8 +472,14 @@ def per_step_reading(stack: TaskStack, solver: str | None = "clarabel", attempt:
         rows = []
         for t, f in zip(st.tasks, floors, strict=True):
             gap = float(np.linalg.eigvalsh(np.asarray(t.sigma_d) - f).min())
-            rows.append({"task": t.name, "floor_diag": np.diag(f).tolist(),
-                         "sigma_d_diag": np.diag(t.sigma_d).tolist(), "min_eig_sigma_d_minus_floor": gap})
+            rows.append(
+                {
+                    "task": t.name,
+                    "floor_diag": np.diag(f).tolist(),
+                    "sigma_d_diag": np.diag(t.sigma_d).tolist(),
+                    "min_eig_sigma_d_minus_floor": gap,
+                }
+            )
         try:
             check_noise_floors(sc)
             verdict = "accepted"
@@ -469,8 +515,7 @@ def figure_tasks(path: Path, scenario: Scenario, by_col: Mapping[str, Controller
     N, dt = st.horizon, st.dt
     t = np.arange(N + 1) * dt
     tf = np.linspace(0.0, N * dt, 200)
-    panels = [(0, 0, "(a) end-effector x [m]"), (0, 1, "(b) end-effector y (height) [m]"),
-              (1, 0, "(c) cart x [m]")]
+    panels = [(0, 0, "(a) end-effector x [m]"), (0, 1, "(b) end-effector y (height) [m]"), (1, 0, "(c) cart x [m]")]
     targets = scenario.terminal_targets()
     fig, axes = plt.subplots(1, 3, figsize=(15, 4.4))
     for ax, (ti, a, title) in zip(axes, panels, strict=True):
@@ -486,11 +531,13 @@ def figure_tasks(path: Path, scenario: Scenario, by_col: Mapping[str, Controller
             ax.plot(t, mu[:, a], "-", color=c, lw=1.8 if col != "OSC w/o" else 1.2, label=f"{col} mean")
             if col == "HCC-SF w/":  # the extra column: tube edges only, so that HCC w/'s tube stays readable
                 for sgn in (-2, 2):
-                    ax.plot(t, mu[:, a] + sgn * sd[:, a], "--", color=c, lw=0.9,
-                            label=f"{col} ±2σ" if sgn < 0 else None)
+                    ax.plot(
+                        t, mu[:, a] + sgn * sd[:, a], "--", color=c, lw=0.9, label=f"{col} ±2σ" if sgn < 0 else None
+                    )
             elif col != "OSC w/o":
-                ax.fill_between(t, mu[:, a] - 2 * sd[:, a], mu[:, a] + 2 * sd[:, a], color=c, alpha=0.18,
-                                lw=0, label=f"{col} ±2σ")
+                ax.fill_between(
+                    t, mu[:, a] - 2 * sd[:, a], mu[:, a] + 2 * sd[:, a], color=c, alpha=0.18, lw=0, label=f"{col} ±2σ"
+                )
         ax.plot([N * dt], [st.tasks[ti].goal[a]], "*", color="0.2", ms=11, label="goal")
         ax.plot([N * dt], [targets[ti][a]], "x", color="tab:blue", ms=9, mew=2, label="HCC target μ^d_N")
         ax.set_title(title)
@@ -536,8 +583,9 @@ def figure_terminal(path: Path, scenario: Scenario, by_col: Mapping[str, Control
         ax.scatter(p[:, 0], p[:, 1], s=6, alpha=0.45, color=_COLORS[col], label=f"{col} ({p.shape[0]} runs)")
         if col == "HCC w/" and p.shape[0] >= 3:
             e = _ellipse_xy(p.mean(axis=0), np.cov(p.T), ELLIPSE_LEVEL)
-            ax.plot(e[:, 0], e[:, 1], "--", color="navy", lw=1.2,
-                    label=f"HCC w/ Monte-Carlo {ELLIPSE_LEVEL:.0%} ellipse")
+            ax.plot(
+                e[:, 0], e[:, 1], "--", color="navy", lw=1.2, label=f"HCC w/ Monte-Carlo {ELLIPSE_LEVEL:.0%} ellipse"
+            )
     keep_in_view = [np.asarray(targets[0], dtype=float)[None], np.asarray(st.tasks[0].goal, dtype=float)[None]]
     sig = np.asarray(st.tasks[0].sigma_d, dtype=float)
     if sig.shape == (2, 2):
@@ -581,8 +629,13 @@ def figure_terminal(path: Path, scenario: Scenario, by_col: Mapping[str, Control
         ax.axvline(float(st.tasks[1].goal[0]), color="0.3", ls=":", lw=1.5, label="goal")
         if s2 is not None:
             for sgn in (-2, 2):
-                ax.axvline(float(targets[1][0]) + sgn * s2, color="k", ls="--", lw=0.9,
-                           label="μ^d_N ± 2√Σ^d" if sgn < 0 else None)
+                ax.axvline(
+                    float(targets[1][0]) + sgn * s2,
+                    color="k",
+                    ls="--",
+                    lw=0.9,
+                    label="μ^d_N ± 2√Σ^d" if sgn < 0 else None,
+                )
         ax.legend(fontsize=7)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
@@ -602,8 +655,7 @@ def _md_table(header: Sequence[str], rows: Sequence[Sequence[Any]]) -> list[str]
 
 def cell_row(c: Cell) -> list[str]:
     """The Markdown row of one cell in the side-by-side table (the format the tests parse)."""
-    return [c.row, c.column, fmt_num(c.ours), fmt_ci(c.ci), c.ci_method, fmt_num(c.paper),
-            fmt_num(c.ratio, 3), c.note]
+    return [c.row, c.column, fmt_num(c.ours), fmt_ci(c.ci), c.ci_method, fmt_num(c.paper), fmt_num(c.ratio, 3), c.note]
 
 
 def _compact_table(cells: list[Cell], has_sf: bool) -> list[str]:
@@ -690,9 +742,11 @@ def write_paper_report(
     title_n = f"N = {st.horizon}"
     L.append(f"# Paper reproduction: Table I, Fig. 1 and Fig. 2 ({st.name}, {title_n})")
     L.append("")
-    L.append("Generated by `hccbench.paper` — do not edit by hand; every number below is computed from the runs "
-             "except the paper's published values (`PAPER_TABLE_I` in `hccbench/paper.py`, from "
-             f"{PAPER_SOURCE}).")
+    L.append(
+        "Generated by `hccbench.paper` — do not edit by hand; every number below is computed from the runs "
+        "except the paper's published values (`PAPER_TABLE_I` in `hccbench/paper.py`, from "
+        f"{PAPER_SOURCE})."
+    )
     L.append("")
     failed = [r for r in runs_d.values() if r.status != "ok"]
     chance_kind = st.hcc.get("chance", "lmax")
@@ -711,26 +765,40 @@ def write_paper_report(
         ("Monte-Carlo runs per controller", fmt_num(samples)),
         ("noise-bank seed", fmt_num(seed)),
         ("common random numbers", "yes: one noise bank (initial states and process noise) for every controller"),
-        ("scenario", f"`{st.name}`: N = {st.horizon}, Δt = {st.dt} s, {st.substeps} substeps, noise mode "
-                     f"`{st.noise_mode}`, chance `{chance_kind}` on `{st.hcc.get('chance_state', 'full')}` "
-                     f"state, hierarchy `{st.hcc.get('hierarchy')}`, execution `{st.hcc.get('execution')}`"),
+        (
+            "scenario",
+            f"`{st.name}`: N = {st.horizon}, Δt = {st.dt} s, {st.substeps} substeps, noise mode "
+            f"`{st.noise_mode}`, chance `{chance_kind}` on `{st.hcc.get('chance_state', 'full')}` "
+            f"state, hierarchy `{st.hcc.get('hierarchy')}`, execution `{st.hcc.get('execution')}`",
+        ),
         ("SDP back-end", f"`{meta.get('solver', '')}`"),
         ("git commit", f"`{meta.get('git') or provenance.git_state().label}`"),
         ("wall time of the whole run", fmt_num(meta.get("wall_time")) + " s"),
-        ("1-min load average (start / end)", " / ".join(
-            fmt_num(x[0], 3) if x else "–" for x in ((meta.get("loadavg") or {}).get(k) for k in ("start", "end"))
-        )),
-        ("confidence intervals", "95 %; methods per cell (t: Student-t of the mean; chi-square: of the variance; "
-                                 "bootstrap-percentile(-paired): 1000 resamples over runs, paired = same indices "
-                                 "for HCC and OSC; clopper-pearson: of a fraction)"),
+        (
+            "1-min load average (start / end)",
+            " / ".join(
+                fmt_num(x[0], 3) if x else "–" for x in ((meta.get("loadavg") or {}).get(k) for k in ("start", "end"))
+            ),
+        ),
+        (
+            "confidence intervals",
+            "95 %; methods per cell (t: Student-t of the mean; chi-square: of the variance; "
+            "bootstrap-percentile(-paired): 1000 resamples over runs, paired = same indices "
+            "for HCC and OSC; clopper-pearson: of a fraction)",
+        ),
     ]
     mach = (meta.get("provenance") or {}).get("machine") or {}
     if mach:
         blas = mach.get("blas") or {}
         kernel = f", kernel {blas['kernel']}" if blas.get("kernel") else ""
-        prov.append(("hardware", f"{mach.get('cpu', '?')}, {mach.get('logical_cores', '?')} logical cores, "
-                                 f"{mach.get('memory_gib', '?')} GiB; BLAS "
-                                 f"{blas.get('configuration') or blas.get('name', '?')}{kernel}"))
+        prov.append(
+            (
+                "hardware",
+                f"{mach.get('cpu', '?')}, {mach.get('logical_cores', '?')} logical cores, "
+                f"{mach.get('memory_gib', '?')} GiB; BLAS "
+                f"{blas.get('configuration') or blas.get('name', '?')}{kernel}",
+            )
+        )
     vers = (meta.get("provenance") or {}).get("versions") or {}
     if vers:
         prov.append(("versions", ", ".join(f"{k} {v}" for k, v in vers.items())))
@@ -743,17 +811,21 @@ def write_paper_report(
     # ---- Table I side by side
     L.append("## 1. Table I, cell by cell")
     L.append("")
-    L.append("Columns: our value, its 95 % confidence interval and method, the paper's value, ours/paper. "
-             "Task 1 = end-effector position (x, y = height), task 2 = cart x. Variances are unbiased "
-             f"terminal variances (m²) over the runs that did not diverge; 'Ratio' = 100·var(HCC w/)/var(OSC w/) %. "
-             f"The paper does not state its sample size; ours is S = {fmt_num(samples)}, seed {fmt_num(seed)}. "
-             "ours/paper of a near-zero quantity (e.g. the y means) is not informative. HCC w/ is the paper's "
-             "formulation (`hcc`: history feedback, noise hierarchy, disturbance reconstruction); HCC-SF w/, when "
-             "present, is an extra column (`hcc-sf`: per-stage covariance formulation with its own state-feedback "
-             "hierarchy, docs/method.md 11), compared with the paper's HCC w/ value.")
+    L.append(
+        "Columns: our value, its 95 % confidence interval and method, the paper's value, ours/paper. "
+        "Task 1 = end-effector position (x, y = height), task 2 = cart x. Variances are unbiased "
+        f"terminal variances (m²) over the runs that did not diverge; 'Ratio' = 100·var(HCC w/)/var(OSC w/) %. "
+        f"The paper does not state its sample size; ours is S = {fmt_num(samples)}, seed {fmt_num(seed)}. "
+        "ours/paper of a near-zero quantity (e.g. the y means) is not informative. HCC w/ is the paper's "
+        "formulation (`hcc`: history feedback, noise hierarchy, disturbance reconstruction); HCC-SF w/, when "
+        "present, is an extra column (`hcc-sf`: per-stage covariance formulation with its own state-feedback "
+        "hierarchy, docs/method.md 11), compared with the paper's HCC w/ value."
+    )
     L.append("")
-    L += _md_table(["quantity", "column", "ours", "95 % CI", "CI method", "paper", "ours/paper", "note"],
-                   [cell_row(c) for c in cells])
+    L += _md_table(
+        ["quantity", "column", "ours", "95 % CI", "CI method", "paper", "ours/paper", "note"],
+        [cell_row(c) for c in cells],
+    )
     L.append("")
     L.append("Compact view in the paper's layout, ours (paper):")
     L.append("")
@@ -772,31 +844,78 @@ def write_paper_report(
         backend = info.get("backend") or info.get("solver") or run.solver
         for d in sdp_task_info(run):
             sdp_rows.append(
-                [col, d["name"], f"`{backend}`", d["status"], fmt_num(d["objective"]), fmt_num(d["setup_time"]),
-                 fmt_num(d["solve_time"]) + (" †" if d["solve_includes_setup"] else ""), fmt_num(d["wall_time"]),
-                 fmt_num(d["iterations"]),
-                 fmt_num(d["cg_rounds"]), fmt_num(d["n_vars"]), fmt_num(d["n_rows"]),
-                 f"{fmt_num(d['largest_psd'])} / {fmt_num(d['n_psd'])}", d["solver_message"]]
+                [
+                    col,
+                    d["name"],
+                    f"`{backend}`",
+                    d["status"],
+                    fmt_num(d["objective"]),
+                    fmt_num(d["setup_time"]),
+                    fmt_num(d["solve_time"]) + (" †" if d["solve_includes_setup"] else ""),
+                    fmt_num(d["wall_time"]),
+                    fmt_num(d["iterations"]),
+                    fmt_num(d["cg_rounds"]),
+                    fmt_num(d["n_vars"]),
+                    fmt_num(d["n_rows"]),
+                    f"{fmt_num(d['largest_psd'])} / {fmt_num(d['n_psd'])}",
+                    d["solver_message"],
+                ]
             )
-        sdp_rows.append([col, "(whole prepare)", f"`{backend}`", run.status, "", "", "",
-                         fmt_num(run.prepare_time), "", "", "", "", "", ""])
+        sdp_rows.append(
+            [
+                col,
+                "(whole prepare)",
+                f"`{backend}`",
+                run.status,
+                "",
+                "",
+                "",
+                fmt_num(run.prepare_time),
+                "",
+                "",
+                "",
+                "",
+                "",
+                "",
+            ]
+        )
     if sdp_rows:
-        L += _md_table(["run", "task", "back-end", "status", "optimal cost J_i", "setup (s)", "solve (s)",
-                        "task wall (s)", "IPM iterations", "CG rounds", "#variables", "#rows",
-                        "largest PSD / #PSD", "back-end message (last round)"], sdp_rows)
+        L += _md_table(
+            [
+                "run",
+                "task",
+                "back-end",
+                "status",
+                "optimal cost J_i",
+                "setup (s)",
+                "solve (s)",
+                "task wall (s)",
+                "IPM iterations",
+                "CG rounds",
+                "#variables",
+                "#rows",
+                "largest PSD / #PSD",
+                "back-end message (last round)",
+            ],
+            sdp_rows,
+        )
         L.append("")
-        L.append("'setup' and 'solve' are the back-end's own times summed over the constraint-generation rounds "
-                 "(and, for HCC-SF, its accuracy retries); 'task wall' adds the assembly of the conic problem and "
-                 "the constraint checks; '(whole prepare)' adds linearisation and lifting. Sizes are those of the "
-                 "last round. The paper reports 809.4 s and 188.4 s (MATLAB + CVX + MOSEK, 3.4 GHz Core i7), "
-                 "presumably including CVX modelling (not stated); its 'Iterations' column (12, 10) is not "
-                 "defined. HCC-SF costs are for its own hierarchy definition (state feedback, docs/method.md 11) and "
-                 "not equal to HCC's task-2 cost by design.")
+        L.append(
+            "'setup' and 'solve' are the back-end's own times summed over the constraint-generation rounds "
+            "(and, for HCC-SF, its accuracy retries); 'task wall' adds the assembly of the conic problem and "
+            "the constraint checks; '(whole prepare)' adds linearisation and lifting. Sizes are those of the "
+            "last round. The paper reports 809.4 s and 188.4 s (MATLAB + CVX + MOSEK, 3.4 GHz Core i7), "
+            "presumably including CVX modelling (not stated); its 'Iterations' column (12, 10) is not "
+            "defined. HCC-SF costs are for its own hierarchy definition (state feedback, docs/method.md 11) and "
+            "not equal to HCC's task-2 cost by design."
+        )
         if any("†" in r[6] for r in sdp_rows):
             L.append("")
-            L.append("† setup + solve exceeds the task's wall time: this back-end's reported solve time includes its "
-                     "setup (Clarabel's own `solve_time` always does; the mark is set where the sum visibly "
-                     "exceeds the wall time), so the solve phase alone is about solve − setup.")
+            L.append(
+                "† setup + solve exceeds the task's wall time: this back-end's reported solve time includes its "
+                "setup (Clarabel's own `solve_time` always does; the mark is set where the sum visibly "
+                "exceeds the wall time), so the solve phase alone is about solve − setup."
+            )
     else:
         L.append("No SDP diagnostics (the HCC run is missing).")
     L.append("")
@@ -811,27 +930,58 @@ def write_paper_report(
             continue
         for t in tnames:
             cin = constrained_chance(m, t, int(m.get("used") or 0))
-            rows.append([col, t, fmt_num(m.get(f"{t}.l2_goal")), fmt_num(m.get(f"{t}.l2_target")),
-                         fmt_ci(m.get(f"{t}.l2_target.ci")), fmt_num(m.get(f"{t}.e_mean")),
-                         fmt_num(m.get(f"{t}.chance_min")), fmt_ci(m.get(f"{t}.chance_min.ci")),
-                         fmt_num(m.get(f"{t}.chance_min_stage")), fmt_num(cin["min"]), fmt_ci(cin["ci"]),
-                         fmt_num(cin["stage"]),
-                         f"{fmt_num(m.get(f'{t}.chance_eta'))} / {fmt_num(m.get(f'{t}.chance_eps'))}",
-                         fmt_num(m.get(f"{t}.promise")), fmt_ci(m.get(f"{t}.promise.ci"))])
+            rows.append(
+                [
+                    col,
+                    t,
+                    fmt_num(m.get(f"{t}.l2_goal")),
+                    fmt_num(m.get(f"{t}.l2_target")),
+                    fmt_ci(m.get(f"{t}.l2_target.ci")),
+                    fmt_num(m.get(f"{t}.e_mean")),
+                    fmt_num(m.get(f"{t}.chance_min")),
+                    fmt_ci(m.get(f"{t}.chance_min.ci")),
+                    fmt_num(m.get(f"{t}.chance_min_stage")),
+                    fmt_num(cin["min"]),
+                    fmt_ci(cin["ci"]),
+                    fmt_num(cin["stage"]),
+                    f"{fmt_num(m.get(f'{t}.chance_eta'))} / {fmt_num(m.get(f'{t}.chance_eps'))}",
+                    fmt_num(m.get(f"{t}.promise")),
+                    fmt_ci(m.get(f"{t}.promise.ci")),
+                ]
+            )
     L.append("### 3.1 Errors to the HCC target, chance constraints, promise kept")
     L.append("")
-    L.append("L2 to the goal is Table I's; L2 to μ^d_N is the error to what HCC is asked to reach (the "
-             "noise-free OSC terminal task position). e_mean = mean normalised terminal error "
-             "√((ϑ−μ^d)ᵀ(Σ^d)⁻¹(ϑ−μ^d)/n_i) (docs/method.md 7). Chance = min over τ = 1..N of the fraction of runs "
-             "with ‖x_{i,τ} − μ̂_{i,τ}‖ ≤ ε_i on the full task state (positions and velocities), to be compared "
-             "with η; the SDP imposes it at τ = 1..N−1 only (the terminal stage has the position bound Σ^d and "
-             "no constraint on the velocities, docs/method.md 8.1), hence the second minimum. "
-             "Promise = λ_max(Σ̂_N, Σ^d): the smallest c with Σ̂_N ⪯ c·Σ^d (≤ 1: the terminal "
-             "bound is kept by the nonlinear Monte-Carlo).")
+    L.append(
+        "L2 to the goal is Table I's; L2 to μ^d_N is the error to what HCC is asked to reach (the "
+        "noise-free OSC terminal task position). e_mean = mean normalised terminal error "
+        "√((ϑ−μ^d)ᵀ(Σ^d)⁻¹(ϑ−μ^d)/n_i) (docs/method.md 7). Chance = min over τ = 1..N of the fraction of runs "
+        "with ‖x_{i,τ} − μ̂_{i,τ}‖ ≤ ε_i on the full task state (positions and velocities), to be compared "
+        "with η; the SDP imposes it at τ = 1..N−1 only (the terminal stage has the position bound Σ^d and "
+        "no constraint on the velocities, docs/method.md 8.1), hence the second minimum. "
+        "Promise = λ_max(Σ̂_N, Σ^d): the smallest c with Σ̂_N ⪯ c·Σ^d (≤ 1: the terminal "
+        "bound is kept by the nonlinear Monte-Carlo)."
+    )
     L.append("")
-    L += _md_table(["column", "task", "L2 to goal", "L2 to μ^d_N", "95 % CI", "e_mean", "chance min τ ≤ N",
-                    "95 % CI", "at stage", "chance min τ ≤ N−1", "95 % CI", "at stage", "η / ε", "promise",
-                    "95 % CI"], rows)
+    L += _md_table(
+        [
+            "column",
+            "task",
+            "L2 to goal",
+            "L2 to μ^d_N",
+            "95 % CI",
+            "e_mean",
+            "chance min τ ≤ N",
+            "95 % CI",
+            "at stage",
+            "chance min τ ≤ N−1",
+            "95 % CI",
+            "at stage",
+            "η / ε",
+            "promise",
+            "95 % CI",
+        ],
+        rows,
+    )
     L.append("")
 
     L.append("### 3.2 Hierarchy violation")
@@ -846,15 +996,28 @@ def write_paper_report(
                 key = f"{tnames[k]}>{tnames[i]}"
                 l2k, l2i = m.get(f"{tnames[k]}.l2_goal"), m.get(f"{tnames[i]}.l2_goal")
                 paper_claim = None if l2k is None or l2i is None else bool(l2k > l2i)
-                hv_rows.append([col, key, fmt_num(m.get(f"hv_frac.{key}")), fmt_ci(m.get(f"hv_frac.{key}.ci")),
-                                fmt_num(m.get(f"hv_mean.{key}")), fmt_num(m.get(f"hv_diff.{key}")),
-                                fmt_ci(m.get(f"hv_diff.{key}.ci")), fmt_num(paper_claim)])
-    L.append("HV_frac = fraction of runs whose higher-priority normalised error exceeds the lower one's "
-             "(e_1 > e_2); HV_mean = 1[E e_1 > E e_2]; the last column is the paper's own test, "
-             "'L2 error of task 1 > L2 error of task 2' on the mean-to-goal errors (E15).")
+                hv_rows.append(
+                    [
+                        col,
+                        key,
+                        fmt_num(m.get(f"hv_frac.{key}")),
+                        fmt_ci(m.get(f"hv_frac.{key}.ci")),
+                        fmt_num(m.get(f"hv_mean.{key}")),
+                        fmt_num(m.get(f"hv_diff.{key}")),
+                        fmt_ci(m.get(f"hv_diff.{key}.ci")),
+                        fmt_num(paper_claim),
+                    ]
+                )
+    L.append(
+        "HV_frac = fraction of runs whose higher-priority normalised error exceeds the lower one's "
+        "(e_1 > e_2); HV_mean = 1[E e_1 > E e_2]; the last column is the paper's own test, "
+        "'L2 error of task 1 > L2 error of task 2' on the mean-to-goal errors (E15)."
+    )
     L.append("")
-    L += _md_table(["column", "pair", "HV_frac", "95 % CI", "HV_mean", "E(e_1 − e_2)", "95 % CI",
-                    "paper's test: L2_1 > L2_2"], hv_rows)
+    L += _md_table(
+        ["column", "pair", "HV_frac", "95 % CI", "HV_mean", "E(e_1 − e_2)", "95 % CI", "paper's test: L2_1 > L2_2"],
+        hv_rows,
+    )
     L.append("")
 
     L.append("### 3.3 Linear-model promise vs nonlinear Monte-Carlo (terminal position covariance)")
@@ -865,16 +1028,38 @@ def write_paper_report(
         if run is None:
             continue
         for e in linear_vs_mc(scenario, run):
-            lin_rows.append([col, e["task"], _mat(e["sigma_d"]), _mat(e["pred_cov"]), _mat(e["mc_cov"]),
-                             fmt_num(e["pred_over_sigma_d"]), fmt_num(e["mc_over_sigma_d"]),
-                             fmt_num(e["mc_over_pred"])])
+            lin_rows.append(
+                [
+                    col,
+                    e["task"],
+                    _mat(e["sigma_d"]),
+                    _mat(e["pred_cov"]),
+                    _mat(e["mc_cov"]),
+                    fmt_num(e["pred_over_sigma_d"]),
+                    fmt_num(e["mc_over_sigma_d"]),
+                    fmt_num(e["mc_over_pred"]),
+                ]
+            )
     if lin_rows:
-        L.append("λ_max(A, B) = smallest c with A ⪯ c·B. The SDP guarantees pred ⪯ Σ^d on the linearised model "
-                 "(S-2) (own task solved at the margin 0.95·Σ^d when preserving); the Monte-Carlo runs the "
-                 "nonlinear plant (docs/method.md 5, 10: validation caveat).")
+        L.append(
+            "λ_max(A, B) = smallest c with A ⪯ c·B. The SDP guarantees pred ⪯ Σ^d on the linearised model "
+            "(S-2) (own task solved at the margin 0.95·Σ^d when preserving); the Monte-Carlo runs the "
+            "nonlinear plant (docs/method.md 5, 10: validation caveat)."
+        )
         L.append("")
-        L += _md_table(["column", "task", "Σ^d", "linear prediction Σ_N", "Monte-Carlo Σ̂_N",
-                        "pred/Σ^d", "MC/Σ^d (promise kept ≤ 1)", "MC/pred"], lin_rows)
+        L += _md_table(
+            [
+                "column",
+                "task",
+                "Σ^d",
+                "linear prediction Σ_N",
+                "Monte-Carlo Σ̂_N",
+                "pred/Σ^d",
+                "MC/Σ^d (promise kept ≤ 1)",
+                "MC/pred",
+            ],
+            lin_rows,
+        )
     else:
         L.append("No HCC run with linear predictions.")
     L.append("")
@@ -886,11 +1071,27 @@ def write_paper_report(
         m = mcol.get(col)
         if m is None:
             continue
-        drow.append([col, fmt_num(m.get("samples")), fmt_num(m.get("diverged")),
-                     fmt_ci(m.get("diverged_frac.ci")), fmt_num(m.get("clip_events")),
-                     fmt_num(m.get("clip_runs"))])
-    L += _md_table(["column", "runs", "diverged (excluded)", "95 % CI of the fraction", "clipped torque "
-                    "components", "runs with clipping"], drow)
+        drow.append(
+            [
+                col,
+                fmt_num(m.get("samples")),
+                fmt_num(m.get("diverged")),
+                fmt_ci(m.get("diverged_frac.ci")),
+                fmt_num(m.get("clip_events")),
+                fmt_num(m.get("clip_runs")),
+            ]
+        )
+    L += _md_table(
+        [
+            "column",
+            "runs",
+            "diverged (excluded)",
+            "95 % CI of the fraction",
+            "clipped torque components",
+            "runs with clipping",
+        ],
+        drow,
+    )
     tl = scenario.torque_limit
     L.append("")
     L.append(f"Torque limit: {'none' if tl is None else _mat(tl)} N·m.")
@@ -901,15 +1102,19 @@ def write_paper_report(
     L.append("")
     L.append(f"![Fig. 1]({fig1.name})")
     L.append("")
-    L.append("**Fig. 1** (cf. the paper's Fig. 1): task trajectories against time — (a) end-effector x, (b) "
-             "end-effector y (height), (c) cart x; mean and ±2σ tube (σ = per-stage Monte-Carlo standard "
-             "deviation) per controller; dotted: the cubic-spline references; ★ goal, × HCC target μ^d_N.")
+    L.append(
+        "**Fig. 1** (cf. the paper's Fig. 1): task trajectories against time — (a) end-effector x, (b) "
+        "end-effector y (height), (c) cart x; mean and ±2σ tube (σ = per-stage Monte-Carlo standard "
+        "deviation) per controller; dotted: the cubic-spline references; ★ goal, × HCC target μ^d_N."
+    )
     L.append("")
     L.append(f"![Fig. 2]({fig2.name})")
     L.append("")
-    L.append(f"**Fig. 2** (cf. the paper's Fig. 2): (a) terminal end-effector positions of OSC w/ and HCC w/ "
-             f"with the {ELLIPSE_LEVEL:.0%} ellipse of N(μ^d_N, Σ^d) (solid) and of the HCC Monte-Carlo "
-             "(dashed); (b), (c) histograms of the terminal cart x for OSC w/ and HCC w/, with μ^d_N ± 2√Σ^d.")
+    L.append(
+        f"**Fig. 2** (cf. the paper's Fig. 2): (a) terminal end-effector positions of OSC w/ and HCC w/ "
+        f"with the {ELLIPSE_LEVEL:.0%} ellipse of N(μ^d_N, Σ^d) (solid) and of the HCC Monte-Carlo "
+        "(dashed); (b), (c) histograms of the terminal cart x for OSC w/ and HCC w/, with μ^d_N ± 2√Σ^d."
+    )
     L.append("")
 
     # ---- discussion
@@ -920,8 +1125,10 @@ def write_paper_report(
         L.append("## 6. Failures and notes")
         L.append("")
         for r in failed:
-            L.append(f"- `{r.label}` ({r.controller}, back-end `{r.solver or '–'}`): status `{r.status}` after "
-                     f"{fmt_num(r.prepare_time)} s — {r.message or 'no message'}")
+            L.append(
+                f"- `{r.label}` ({r.controller}, back-end `{r.solver or '–'}`): status `{r.status}` after "
+                f"{fmt_num(r.prepare_time)} s — {r.message or 'no message'}"
+            )
         for n in meta.get("notes") or []:
             L.append(f"- {n}")
         L.append("")
@@ -937,13 +1144,13 @@ def write_paper_report(
         "task": st.name,
         "solver": meta.get("solver"),
         "cells": [c.as_dict() for c in cells],
-        "linear_vs_mc": {col: linear_vs_mc(scenario, by_col[col]) for col in ("HCC w/", "HCC-SF w/")
-                         if col in by_col},
+        "linear_vs_mc": {col: linear_vs_mc(scenario, by_col[col]) for col in ("HCC w/", "HCC-SF w/") if col in by_col},
         "per_step": meta.get("per_step"),
         "failed": [{"label": r.label, "status": r.status, "message": r.message} for r in failed],
     }
-    (out / "table1.json").write_text(json.dumps(provenance.portable(_jsonable(payload)), indent=1) + "\n",
-                                     encoding="utf-8")
+    (out / "table1.json").write_text(
+        json.dumps(provenance.portable(_jsonable(payload)), indent=1) + "\n", encoding="utf-8"
+    )
     return readme
 
 
@@ -980,81 +1187,110 @@ def _discussion(
     targets = scenario.terminal_targets()
     # (a) noise reading
     pv = np.diag(st.W) * st.dt
-    L.append("**(a) Noise reading (erratum E12).** The paper's `W = diag(0.03, 0.03, 0.03)` 'adds to the joint "
-             "positions'. We read it as an intensity per second: `x_{τ+1} = F(x_τ, u_τ) + √Δt [I; 0] w_τ`, so the "
-             f"per-step position variance is W·Δt = {_mat(pv)} (Δt = {st.dt} s).")
+    L.append(
+        "**(a) Noise reading (erratum E12).** The paper's `W = diag(0.03, 0.03, 0.03)` 'adds to the joint "
+        "positions'. We read it as an intensity per second: `x_{τ+1} = F(x_τ, u_τ) + √Δt [I; 0] w_τ`, so the "
+        f"per-step position variance is W·Δt = {_mat(pv)} (Δt = {st.dt} s)."
+    )
     ps = meta.get("per_step")
     if isinstance(ps, dict) and "readings" in ps:
         rows = []
         for mode, e in ps["readings"].items():
             for f in e["floors"]:
-                rows.append([mode, f["task"], _mat(f["floor_diag"]), _mat(f["sigma_d_diag"]),
-                             fmt_num(f["min_eig_sigma_d_minus_floor"])])
-        L.append(" The noise of the last interval enters x_N after the last control, so no controller can "
-                 "push the terminal covariance below `J(q^d_N) W J(q^d_N)ᵀ · s` (s = Δt, or 1 per step):")
+                rows.append(
+                    [
+                        mode,
+                        f["task"],
+                        _mat(f["floor_diag"]),
+                        _mat(f["sigma_d_diag"]),
+                        fmt_num(f["min_eig_sigma_d_minus_floor"]),
+                    ]
+                )
+        L.append(
+            " The noise of the last interval enters x_N after the last control, so no controller can "
+            "push the terminal covariance below `J(q^d_N) W J(q^d_N)ᵀ · s` (s = Δt, or 1 per step):"
+        )
         L.append("")
         L += _md_table(["reading", "task", "noise floor (diag)", "Σ^d (diag)", "λ_min(Σ^d − floor)"], rows)
         L.append("")
         pe = ps["readings"].get("per-step", {})
-        L.append(f"With `noise.mode = \"per-step\"` the task loader says: {pe.get('loader', '–')}")
+        L.append(f'With `noise.mode = "per-step"` the task loader says: {pe.get("loader", "–")}')
         if "hcc_status" in pe:
-            L.append(f" and the `hcc` solve on that stack returns status `{pe['hcc_status']}` after "
-                     f"{fmt_num(pe.get('hcc_seconds'))} s ({pe.get('hcc_message') or 'no message'}).")
-        L.append(" Under the per-step reading the paper's own Σ^d is infeasible for every controller, and its "
-                 "HCC cart variance 0.019 < 0.03 would be impossible; the intensity reading is the only one "
-                 "consistent with Table I.")
+            L.append(
+                f" and the `hcc` solve on that stack returns status `{pe['hcc_status']}` after "
+                f"{fmt_num(pe.get('hcc_seconds'))} s ({pe.get('hcc_message') or 'no message'})."
+            )
+        L.append(
+            " Under the per-step reading the paper's own Σ^d is infeasible for every controller, and its "
+            "HCC cart variance 0.019 < 0.03 would be impossible; the intensity reading is the only one "
+            "consistent with Table I."
+        )
     L.append("")
     # (b) OSC gains and the reference
     ref_rows = []
     for i, t in enumerate(st.tasks):
         p = PAPER_TABLE_I["targets"].get(i + 1)
-        ref_rows.append([t.name, _mat(targets[i]), _mat(p), _mat(None if p is None else
-                         np.asarray(targets[i]) - np.asarray(p))])
-    L.append(f"**(b) OSC gains and the reference.** The paper gives no OSC gains ('as in [3]'). Ours: "
-             f"K_p = {fmt_num(st.kp)}, K_d = {fmt_num(st.kd)}, damped-inverse λ = "
-             f"{tuple(float(x) for x in st.damping)}, null-space damping {fmt_num(st.posture_damping)}. The "
-             "noise-free reference (OSC w/o) therefore ends elsewhere than the paper's, and HCC's terminal "
-             "targets μ^d_N are ours, not the paper's:")
+        ref_rows.append(
+            [t.name, _mat(targets[i]), _mat(p), _mat(None if p is None else np.asarray(targets[i]) - np.asarray(p))]
+        )
+    L.append(
+        f"**(b) OSC gains and the reference.** The paper gives no OSC gains ('as in [3]'). Ours: "
+        f"K_p = {fmt_num(st.kp)}, K_d = {fmt_num(st.kd)}, damped-inverse λ = "
+        f"{tuple(float(x) for x in st.damping)}, null-space damping {fmt_num(st.posture_damping)}. The "
+        "noise-free reference (OSC w/o) therefore ends elsewhere than the paper's, and HCC's terminal "
+        "targets μ^d_N are ours, not the paper's:"
+    )
     L.append("")
     L += _md_table(["task", "our μ^d_N (OSC w/o)", "paper's μ_N", "difference"], ref_rows)
     L.append("")
-    L.append("Both goals are mutually unreachable (|EE − pivot| would be 2.5 m > l1 + l2 = 2 m), so the arm is "
-             "driven near its stretched singularity, where the reference is sensitive to K_p, K_d and λ "
-             "(docs/method.md 8). Every mean and L2 error of Table I inherits this difference; the variances and "
-             "ratios depend on it less directly.")
+    L.append(
+        "Both goals are mutually unreachable (|EE − pivot| would be 2.5 m > l1 + l2 = 2 m), so the arm is "
+        "driven near its stretched singularity, where the reference is sensitive to K_p, K_d and λ "
+        "(docs/method.md 8). Every mean and L2 error of Table I inherits this difference; the variances and "
+        "ratios depend on it less directly."
+    )
     L.append("")
     # (c) cost
     hcc = by_col.get("HCC w/")
     c1, c2 = _cell(cells, "sdp1.optimal|SDP"), _cell(cells, "sdp2.optimal|SDP")
-    L.append("**(c) The cost (erratum E9).** We minimise E Σ_τ δx_iᵀ R_x δx_i + δu_iᵀ R_u δu_i of the "
-             "*deviations* from the reference (S-9; τ = 0..N; R_u = I_3 because the paper's 2×2 R_u1 is ill-sized, "
-             "E7); the paper penalises the *absolute* task state. Our optimal costs "
-             f"({fmt_num(c1.ours if c1 else None)}, {fmt_num(c2.ours if c2 else None)}) are therefore not "
-             "comparable with 6557.8 and 14099.5.")
+    L.append(
+        "**(c) The cost (erratum E9).** We minimise E Σ_τ δx_iᵀ R_x δx_i + δu_iᵀ R_u δu_i of the "
+        "*deviations* from the reference (S-9; τ = 0..N; R_u = I_3 because the paper's 2×2 R_u1 is ill-sized, "
+        "E7); the paper penalises the *absolute* task state. Our optimal costs "
+        f"({fmt_num(c1.ours if c1 else None)}, {fmt_num(c2.ours if c2 else None)}) are therefore not "
+        "comparable with 6557.8 and 14099.5."
+    )
     if hcc is not None:
         parts = []
         for i, t in enumerate(st.tasks):
             a = absolute_state_cost(scenario, hcc, i)
-            parts.append(f"task {i + 1} ({t.name}): {fmt_num(a['linear'])} (linear model), "
-                         f"{fmt_num(a['monte_carlo'])} (Monte-Carlo)")
-        L.append(" For scale, the state part of a paper-style cost on the absolute task state, "
-                 "E Σ_{τ=0}^{N} x_iᵀ R_x x_i, of our HCC closed loop is " + "; ".join(parts) +
-                 " — of the size of the paper's numbers, i.e. dominated by the fixed nominal trajectory, not "
-                 "by anything the controller decides.")
+            parts.append(
+                f"task {i + 1} ({t.name}): {fmt_num(a['linear'])} (linear model), "
+                f"{fmt_num(a['monte_carlo'])} (Monte-Carlo)"
+            )
+        L.append(
+            " For scale, the state part of a paper-style cost on the absolute task state, "
+            "E Σ_{τ=0}^{N} x_iᵀ R_x x_i, of our HCC closed loop is "
+            + "; ".join(parts)
+            + " — of the size of the paper's numbers, i.e. dominated by the fixed nominal trajectory, not "
+            "by anything the controller decides."
+        )
     L.append("")
     # (d) hierarchy claim
     mh = mcol.get("HCC w/", {})
     mo = mcol.get("OSC w/", {})
     if len(tn) >= 2:
         k = f"{tn[0]}>{tn[1]}"
-        L.append("**(d) The hierarchy claim (erratum E15).** The paper says HCC keeps the 1st-task error below "
-                 "the 2nd-task error, but its own Table I gives 0.425 > 0.420 for HCC w/. Ours: OSC w/ "
-                 f"{fmt_num(mo.get(f'{tn[0]}.l2_goal'))} vs {fmt_num(mo.get(f'{tn[1]}.l2_goal'))}, HCC w/ "
-                 f"{fmt_num(mh.get(f'{tn[0]}.l2_goal'))} vs {fmt_num(mh.get(f'{tn[1]}.l2_goal'))}. These are "
-                 "errors of the *mean* to the *goal*; HCC is constrained to the OSC w/o terminal mean, so its "
-                 "mean error equals OSC w/o's up to nonlinear bias by construction and says nothing about the "
-                 "hierarchy. The per-run normalised test (3.2) does: HV_frac = "
-                 f"{fmt_num(mo.get(f'hv_frac.{k}'))} for OSC w/ and {fmt_num(mh.get(f'hv_frac.{k}'))} for HCC w/.")
+        L.append(
+            "**(d) The hierarchy claim (erratum E15).** The paper says HCC keeps the 1st-task error below "
+            "the 2nd-task error, but its own Table I gives 0.425 > 0.420 for HCC w/. Ours: OSC w/ "
+            f"{fmt_num(mo.get(f'{tn[0]}.l2_goal'))} vs {fmt_num(mo.get(f'{tn[1]}.l2_goal'))}, HCC w/ "
+            f"{fmt_num(mh.get(f'{tn[0]}.l2_goal'))} vs {fmt_num(mh.get(f'{tn[1]}.l2_goal'))}. These are "
+            "errors of the *mean* to the *goal*; HCC is constrained to the OSC w/o terminal mean, so its "
+            "mean error equals OSC w/o's up to nonlinear bias by construction and says nothing about the "
+            "hierarchy. The per-run normalised test (3.2) does: HV_frac = "
+            f"{fmt_num(mo.get(f'hv_frac.{k}'))} for OSC w/ and {fmt_num(mh.get(f'hv_frac.{k}'))} for HCC w/."
+        )
         ho, hh = mo.get(f"hv_frac.{k}"), mh.get(f"hv_frac.{k}")
         if ho is not None and hh is not None:
             e1o, e2o = mo.get(f"{tn[0]}.e_mean"), mo.get(f"{tn[1]}.e_mean")
@@ -1075,29 +1311,41 @@ def _discussion(
                 )
         L.append("")
     # (e) linear vs nonlinear
-    L.append("**(e) Linear guarantee vs nonlinear Monte-Carlo (docs/method.md 5, 10).** The terminal-covariance and "
-             "chance constraints hold on the linearised model (S-2) about the reference; Table I is a "
-             "Monte-Carlo on the nonlinear plant (the paper does not say on which model it measured; its own HCC "
-             "EE-x variance 0.021 > Σ^d = 0.02 suggests the nonlinear one).")
+    L.append(
+        "**(e) Linear guarantee vs nonlinear Monte-Carlo (docs/method.md 5, 10).** The terminal-covariance and "
+        "chance constraints hold on the linearised model (S-2) about the reference; Table I is a "
+        "Monte-Carlo on the nonlinear plant (the paper does not say on which model it measured; its own HCC "
+        "EE-x variance 0.021 > Σ^d = 0.02 suggests the nonlinear one)."
+    )
     if hcc is not None:
         parts = []
         for e in linear_vs_mc(scenario, hcc):
-            parts.append(f"{e['task']}: prediction/Σ^d = {fmt_num(e['pred_over_sigma_d'])}, Monte-Carlo/Σ^d = "
-                         f"{fmt_num(e['mc_over_sigma_d'])}")
-        L.append(" Here: " + "; ".join(parts) + ". The gap comes from the linearisation error of an aggressive "
-                 "reference near the singularity (velocity channel, which the disturbance reconstruction of "
-                 "P-38 does not see) and the curvature of the task map acting on the joint-space spread left "
-                 f"free in the null directions (initial spread σ_q = {fmt_num(math.sqrt(st.q_cov[0, 0]))} rad; "
-                 "docs/method.md 5).")
+            parts.append(
+                f"{e['task']}: prediction/Σ^d = {fmt_num(e['pred_over_sigma_d'])}, Monte-Carlo/Σ^d = "
+                f"{fmt_num(e['mc_over_sigma_d'])}"
+            )
+        L.append(
+            " Here: " + "; ".join(parts) + ". The gap comes from the linearisation error of an aggressive "
+            "reference near the singularity (velocity channel, which the disturbance reconstruction of "
+            "P-38 does not see) and the curvature of the task map acting on the joint-space spread left "
+            f"free in the null directions (initial spread σ_q = {fmt_num(math.sqrt(st.q_cov[0, 0]))} rad; "
+            "docs/method.md 5)."
+        )
     L.append("")
     # (f) the OSC baseline behind every ratio
     if mo:
         t1, t2 = tn[0], tn[1] if len(tn) > 1 else tn[0]
-        axes1 = [k.split("var_")[1] for k in mo if k.startswith(f"{t1}.var_") and "ratio" not in k
-                 and not k.endswith((".ci", ".ci_method"))]
+        axes1 = [
+            k.split("var_")[1]
+            for k in mo
+            if k.startswith(f"{t1}.var_") and "ratio" not in k and not k.endswith((".ci", ".ci_method"))
+        ]
         v1 = [mo.get(f"{t1}.var_{a}") for a in axes1]
-        v2 = [mo.get(k) for k in mo if k.startswith(f"{t2}.var_") and "ratio" not in k
-              and not k.endswith((".ci", ".ci_method"))]
+        v2 = [
+            mo.get(k)
+            for k in mo
+            if k.startswith(f"{t2}.var_") and "ratio" not in k and not k.endswith((".ci", ".ci_method"))
+        ]
         div = mo.get("diverged")
         L.append(
             "**(f) The OSC baseline behind every ratio.** 'Ratio' divides by OSC w/'s variance, and our OSC (gains "
@@ -1121,9 +1369,11 @@ def _discussion(
         la = meta.get("loadavg")
         load = ""
         if isinstance(la, dict) and la.get("start") is not None:
-            load = (f" The machine is shared (2 cores; 1-min load average {fmt_num(la['start'][0], 3)} at the start "
-                    f"and {fmt_num(la.get('end', [None])[0], 3)} at the end of this run), so wall times are upper "
-                    "bounds for an idle machine.")
+            load = (
+                f" The machine is shared (2 cores; 1-min load average {fmt_num(la['start'][0], 3)} at the start "
+                f"and {fmt_num(la.get('end', [None])[0], 3)} at the end of this run), so wall times are upper "
+                "bounds for an idle machine."
+            )
         tparts = ", ".join(
             f"{d['name']}: {fmt_num(d['wall_time'])} s (back-end setup {fmt_num(d['setup_time'])} s, in the solver "
             f"{fmt_num(d['solve_time'])} s{' incl. setup' if d['solve_includes_setup'] else ''}, "
@@ -1137,11 +1387,13 @@ def _discussion(
             "larger than task 1's in rows although it has fewer variables." + load
         )
         L.append("")
-    L.append(f"**(h) Model details the paper leaves open** (docs/method.md 8): uniform slender rods, semi-implicit "
-             f"Euler with {st.substeps} substeps, {n} joints q = [x_cart, θ1, θ2]; Σ^d on positions only (E8); "
-             "η_1 = η_2 = 0.99 with the nested ε rule; higher priorities preserved (3.5) with the 0.95 margin; "
-             "TV-LQR pre-stabilisation; the paper's sample size is unknown, so our confidence intervals are the "
-             "only statement of Monte-Carlo precision on either side.")
+    L.append(
+        f"**(h) Model details the paper leaves open** (docs/method.md 8): uniform slender rods, semi-implicit "
+        f"Euler with {st.substeps} substeps, {n} joints q = [x_cart, θ1, θ2]; Σ^d on positions only (E8); "
+        "η_1 = η_2 = 0.99 with the nested ε rule; higher priorities preserved (3.5) with the 0.95 margin; "
+        "TV-LQR pre-stabilisation; the paper's sample size is unknown, so our confidence intervals are the "
+        "only statement of Monte-Carlo precision on either side."
+    )
     L.append("")
     return L
 
@@ -1227,13 +1479,21 @@ def run_paper(
     comp = evaluate(stack, seed, samples, requests, scenario=sc)
     runs = {r.label: r for r in comp.runs}
     state = provenance.git_state()
-    meta: dict[str, Any] = {"command": command, "samples": samples, "seed": seed, "solver": solver,
-                            "git": state.label, "git_state": {"commit": state.commit, "dirty": state.dirty,
-                                                              "changed": state.changed}, "notes": []}
+    meta: dict[str, Any] = {
+        "command": command,
+        "samples": samples,
+        "seed": seed,
+        "solver": solver,
+        "git": state.label,
+        "git_state": {"commit": state.commit, "dirty": state.dirty, "changed": state.changed},
+        "notes": [],
+    }
     for r in comp.runs:
         if r.controller == "hcc-sf" and r.status != "ok":
-            meta["notes"].append(f"`hcc-sf` did not produce a run (status `{r.status}`); its extra column is "
-                                 "omitted, the `hcc` columns are unaffected.")
+            meta["notes"].append(
+                f"`hcc-sf` did not produce a run (status `{r.status}`); its extra column is "
+                "omitted, the `hcc` columns are unaffected."
+            )
     if per_step:
         try:
             meta["per_step"] = per_step_reading(stack, solver)
@@ -1255,8 +1515,13 @@ def save_runs(path: str | Path, pr: PaperRun) -> Path:
 
     p = Path(path)
     p.parent.mkdir(parents=True, exist_ok=True)
-    blob = {"stack": pr.scenario.stack, "X_ref": pr.scenario.X_ref, "runs": pr.runs, "metrics": pr.metrics,
-            "meta": pr.meta}
+    blob = {
+        "stack": pr.scenario.stack,
+        "X_ref": pr.scenario.X_ref,
+        "runs": pr.runs,
+        "metrics": pr.metrics,
+        "meta": pr.meta,
+    }
     with p.open("wb") as f:
         pickle.dump(blob, f, protocol=pickle.HIGHEST_PROTOCOL)
     return p
@@ -1298,9 +1563,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--no-per-step", action="store_true", help="skip the per-step noise (E12) check")
     p.add_argument("--save-runs", default=None, help="also pickle the runs there (to re-render without re-running)")
     p.add_argument("--from-runs", default=None, help="re-render the report from a --save-runs file (no runs)")
-    p.add_argument("--allow-dirty", action="store_true",
-                   help="write the report from a work tree with uncommitted changes (recorded as '+dirty', with a "
-                        "banner); without it a modified tree is refused")
+    p.add_argument(
+        "--allow-dirty",
+        action="store_true",
+        help="write the report from a work tree with uncommitted changes (recorded as '+dirty', with a "
+        "banner); without it a modified tree is refused",
+    )
     args = p.parse_args(argv)
     try:
         from hccbench.conic import make_solver
@@ -1324,8 +1592,15 @@ def main(argv: Sequence[str] | None = None) -> int:
             provenance.require_clean(state, args.allow_dirty, "python -m hccbench.paper")
             cmd = "python -m hccbench.paper " + " ".join(sys.argv[1:] if argv is None else list(argv))
             cmd = provenance.portable_text(cmd)
-            pr = run_paper(args.samples, args.seed, args.solver, stack=stack, include_sf=not args.no_sf,
-                           per_step=not args.no_per_step, command=cmd.strip())
+            pr = run_paper(
+                args.samples,
+                args.seed,
+                args.solver,
+                stack=stack,
+                include_sf=not args.no_sf,
+                per_step=not args.no_per_step,
+                command=cmd.strip(),
+            )
             if args.save_runs:
                 save_runs(args.save_runs, pr)
         path = write_paper_report(args.out, pr.scenario, pr.runs, pr.metrics, pr.meta)

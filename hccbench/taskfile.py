@@ -37,7 +37,7 @@ SCHEMA: dict[str, dict[str, tuple[bool, str, str]]] = {
         "reachable": (False, "boolean", "whether all goals are mutually reachable (default true)"),
     },
     "initial": {
-        "q_mean": (False, "list of n numbers or \"default\"", "mean initial configuration μ_q0 (rad/m)"),
+        "q_mean": (False, 'list of n numbers or "default"', "mean initial configuration μ_q0 (rad/m)"),
         "q_cov": (True, "number, list of n, or n x n matrix", "initial configuration covariance Σ_q0"),
     },
     "noise": {
@@ -48,17 +48,17 @@ SCHEMA: dict[str, dict[str, tuple[bool, str, str]]] = {
         ),
         "mode": (
             False,
-            "\"intensity\" or \"per-step\"",
+            '"intensity" or "per-step"',
             "intensity: W per second of simulated time; per-step: per control interval (E12)",
         ),
         "model": (
             False,
-            "\"position\" or \"actuator\"",
+            '"position" or "actuator"',
             "position: x⁺ = F(x, u) + s[I;0]w (S-1, default); actuator: x⁺ = F(x, u + s w)",
         ),
     },
     "limits": {
-        "torque": (False, "number, list of n, or \"robot\"", "symmetric torque bound |u_j| <= u_max (N·m)"),
+        "torque": (False, 'number, list of n, or "robot"', "symmetric torque bound |u_j| <= u_max (N·m)"),
         "joint_limits": (
             False,
             "boolean",
@@ -66,7 +66,9 @@ SCHEMA: dict[str, dict[str, tuple[bool, str, str]]] = {
         ),
         "torque_eta": (False, "number in (0, 1)", "HCC input chance level for torque limits (default 0.95)"),
         "joint_eta": (
-            False, "number in (0, 1)", "HCC chance level per stage and joint of the joint limits (default 0.95)"
+            False,
+            "number in (0, 1)",
+            "HCC chance level per stage and joint of the joint limits (default 0.95)",
         ),
     },
     "mismatch": {
@@ -89,16 +91,16 @@ SCHEMA: dict[str, dict[str, tuple[bool, str, str]]] = {
     "hcc": hcc_config.schema(),
     "task": {
         "name": (True, "string", "task name (unique in the stack)"),
-        "map": (True, "\"frame\", \"joint\", \"com\" or \"orientation\"", "kind of task map g_i"),
+        "map": (True, '"frame", "joint", "com" or "orientation"', "kind of task map g_i"),
         "frame": (False, "string", "frame name or alias (map = frame or orientation)"),
         "axes": (
-            False, "list of \"x\"/\"y\"/\"z\"", "selected axes (frame, com) or rotation-vector components (orientation)"
+            False,
+            'list of "x"/"y"/"z"',
+            "selected axes (frame, com) or rotation-vector components (orientation)",
         ),
         "joints": (False, "list of joint indices", "selected joints (map = joint)"),
         "goal": (True, "list of n_i numbers", "goal ϑ^goal_i of the spline reference"),
-        "sigma_d": (
-            True, "number, list of n_i, or n_i x n_i matrix", "terminal position covariance bound Σ^d"
-        ),
+        "sigma_d": (True, "number, list of n_i, or n_i x n_i matrix", "terminal position covariance bound Σ^d"),
         "eta": (False, "number in (0, 1)", "chance level η_i (default 0.99)"),
         "eps": (False, "number > 0", "chance radius ε_i (default max(χ_{d_i}^{-1}(η_i), ε_{i-1}))"),
         "Rx": (False, "number, list of 2 n_i, or matrix", "task-state weight R_x (default identity)"),
@@ -368,9 +370,7 @@ def parse_task_stack(doc: dict[str, Any], path: str, name: str, robot: Any | Non
             if np.any(tl <= 0):
                 raise ctx.fail("limits.torque", f"expected positive bounds, got {t!r}")
     joint_limits = ctx.boolean("limits.joint_limits", lim.get("joint_limits", False))
-    teta = ctx.number(
-        "limits.torque_eta", lim.get("torque_eta", 0.95), lambda x: 0 < x < 1, "a number in (0, 1)"
-    )
+    teta = ctx.number("limits.torque_eta", lim.get("torque_eta", 0.95), lambda x: 0 < x < 1, "a number in (0, 1)")
     jeta = ctx.number("limits.joint_eta", lim.get("joint_eta", 0.95), lambda x: 0 < x < 1, "a number in (0, 1)")
     mismatch = _parse_mismatch(ctx, doc.get("mismatch"), n)
     q0 = robot.q_default if q_mean is None else q_mean  # where the metric weights and orientation references live

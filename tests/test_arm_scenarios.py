@@ -41,6 +41,7 @@ def torque_fixture(arm: str):
     """The frozen issue-7 torque stack of an arm (N = 10)."""
     return load_task_file(str(STACKS / f"{arm}_torque_n10.toml"))
 
+
 ALPHA = 1e-3  # family-wise error of each Monte-Carlo test (Bonferroni over its comparisons)
 S_LIN = 4000  # linear-model Monte-Carlo runs
 S_NONLIN = 200  # nonlinear runs (common random numbers with OSC)

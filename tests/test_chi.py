@@ -93,7 +93,7 @@ def test_paper_scenario_bounds() -> None:
     assert [c.dim for c in ch] == [4, 2]
     assert ch[0].eps == pytest.approx(3.644, abs=1e-3) and ch[1].eps == ch[0].eps
     assert ch[0].bound == pytest.approx(1.0, abs=1e-12)  # c_1 = 1 exactly: ε_1² = χ²_4(η)
-    assert ch[1].bound == pytest.approx(ch[0].eps**2 / stats.chi2.ppf(0.99, 2), rel=1e-12)
+    assert ch[1].bound == pytest.approx(ch[0].eps ** 2 / stats.chi2.ppf(0.99, 2), rel=1e-12)
     assert ch[1].bound == pytest.approx(1.44, abs=5e-3)
     assert ch[0].stages == tuple(range(1, stack.horizon))  # 1..N−1 (docs/method.md 8.1)
     # positions only: d = 2, 1

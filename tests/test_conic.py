@@ -70,9 +70,7 @@ def test_svec_smat_round_trip(S: np.ndarray, layout: str) -> None:
 def test_svec_inner_product_is_trace(XY: tuple[np.ndarray, np.ndarray], layout: str) -> None:
     X, Y = XY
     lhs = svec(X, layout) @ svec(Y, layout)  # type: ignore[arg-type]
-    assert lhs == pytest.approx(
-        np.trace(X @ Y), rel=1e-10, abs=1e-9 * (1 + np.abs(X).max() * np.abs(Y).max())
-    )
+    assert lhs == pytest.approx(np.trace(X @ Y), rel=1e-10, abs=1e-9 * (1 + np.abs(X).max() * np.abs(Y).max()))
 
 
 def test_layouts_are_the_documented_orders() -> None:
@@ -143,9 +141,7 @@ def test_problem_shape_errors() -> None:
     with pytest.raises(ValueError, match="cones cover 3 rows, A has 2"):
         ConicProblem(c=np.zeros(1), A=sp.csc_matrix((2, 1)), b=np.zeros(2), cones=[Cone("psd", 2)])
     with pytest.raises(ValueError, match=r"P \(2, 2\), expected \(1, 1\)"):
-        ConicProblem(
-            c=np.zeros(1), A=sp.csc_matrix((1, 1)), b=np.zeros(1), cones=[Cone("zero", 1)], P=np.eye(2)
-        )
+        ConicProblem(c=np.zeros(1), A=sp.csc_matrix((1, 1)), b=np.zeros(1), cones=[Cone("zero", 1)], P=np.eye(2))
 
 
 # --- make_solver

@@ -147,8 +147,9 @@ def test_hand_derivation_is_self_consistent() -> None:
         assert np.abs(coriolis(q, v) - coriolis_christoffel(q, v)).max() < 1e-12
         # ∂V/∂q by central differences of V
         rest = np.zeros(3)
-        gfd = np.array([(energy(np.r_[q + eps * e, rest]) - energy(np.r_[q - eps * e, rest])) / (2 * eps)
-                        for e in np.eye(3)])
+        gfd = np.array(
+            [(energy(np.r_[q + eps * e, rest]) - energy(np.r_[q - eps * e, rest])) / (2 * eps) for e in np.eye(3)]
+        )
         assert np.abs(gfd - gravity(q)).max() < 1e-7
 
 

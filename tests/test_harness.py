@@ -339,7 +339,16 @@ def test_failures_are_recorded_and_the_sweep_completes(tmp_path):
     # a comparison over the job time limit is killed and recorded, the sweep goes on
     slow = stack_file(tmp_path, "slow", 6, substeps=20000)
     res = hccbench(
-        "run", "--task", f"{slow},{quick}", "--controller", "osc", "--seeds", "2", "--time-limit", "4", *common,
+        "run",
+        "--task",
+        f"{slow},{quick}",
+        "--controller",
+        "osc",
+        "--seeds",
+        "2",
+        "--time-limit",
+        "4",
+        *common,
         check=False,
     )
     assert res.returncode == 3 and "hccbench: error: 2 cells failed" in res.stderr
@@ -438,8 +447,17 @@ def test_unreachable_scheduler_is_one_line_and_exit_2_within_seconds(tmp_path):
         out = tmp_path / "o"
         t0 = time.monotonic()
         proc = hccbench(
-            "run", "--suite", "smoke", "--executor", "dask", "--scheduler", f"127.0.0.1:{port}", "--out", str(out),
-            check=False, timeout=120,
+            "run",
+            "--suite",
+            "smoke",
+            "--executor",
+            "dask",
+            "--scheduler",
+            f"127.0.0.1:{port}",
+            "--out",
+            str(out),
+            check=False,
+            timeout=120,
         )
         elapsed = time.monotonic() - t0
     assert proc.returncode == 2, proc.stderr

@@ -64,10 +64,23 @@ def ur5_stack(horizon=8, dt=0.05, chance="lmax", W=1e-3, sigma_d=(4e-4, 4e-4), e
         "noise": {"W": W},
         "hcc": {"hierarchy": "state", "chance": chance},
         "task": [
-            {"name": "ee", "map": "frame", "frame": "ee", "goal": list(ee0 + [0.05, -0.04, 0.03]),
-             "sigma_d": sigma_d[0], "eps": eps[0]},
-            {"name": "elbow", "map": "frame", "frame": "elbow", "axes": ["z"], "goal": list(el0 + [0.05]),
-             "sigma_d": sigma_d[1], "eps": eps[1]},
+            {
+                "name": "ee",
+                "map": "frame",
+                "frame": "ee",
+                "goal": list(ee0 + [0.05, -0.04, 0.03]),
+                "sigma_d": sigma_d[0],
+                "eps": eps[0],
+            },
+            {
+                "name": "elbow",
+                "map": "frame",
+                "frame": "elbow",
+                "axes": ["z"],
+                "goal": list(el0 + [0.05]),
+                "sigma_d": sigma_d[1],
+                "eps": eps[1],
+            },
         ],
     }
     return parse_task_stack(doc, "<test>", "ur5_sf", robot=robot), robot

@@ -25,6 +25,5 @@ def test_ruff_check_is_clean() -> None:
     cmd = ruff_command()
     if cmd is None:
         pytest.skip("ruff is not installed (pip install ruff, or the [test] extra)")
-    res = subprocess.run([*cmd, "check", "--no-cache", *PATHS], cwd=ROOT, capture_output=True, text=True,
-                         timeout=300)
+    res = subprocess.run([*cmd, "check", "--no-cache", *PATHS], cwd=ROOT, capture_output=True, text=True, timeout=300)
     assert res.returncode == 0, f"ruff check {' '.join(PATHS)} failed:\n{res.stdout}{res.stderr}"

@@ -44,10 +44,22 @@ BUILTIN_DISTS = {
     "suites": "hccbench",
 }
 # a misspelling per kind and the name difflib must suggest
-MISSPELT = {"robots": ("pand", "panda"), "tasks": ("dipc_papr", "dipc_paper"),
-            "controllers": ("osx", "osc"), "solvers": ("clarabl", "clarabel"), "suites": ("defualt", "default")}
-PLUGIN_MODULES = ("hccbench_robots", "hccbench_solvers", "hccbench_tasks", "hccbench.controllers",
-                  "hccbench_acrobot_tp", "hccbench_broken_tp", "pinocchio")
+MISSPELT = {
+    "robots": ("pand", "panda"),
+    "tasks": ("dipc_papr", "dipc_paper"),
+    "controllers": ("osx", "osc"),
+    "solvers": ("clarabl", "clarabel"),
+    "suites": ("defualt", "default"),
+}
+PLUGIN_MODULES = (
+    "hccbench_robots",
+    "hccbench_solvers",
+    "hccbench_tasks",
+    "hccbench.controllers",
+    "hccbench_acrobot_tp",
+    "hccbench_broken_tp",
+    "pinocchio",
+)
 
 
 # ---------------------------------------------------------------------------------------- helpers
@@ -82,14 +94,36 @@ def install_fixtures(names: list[str], target: Path, work: Path) -> str:
         shutil.copytree(FIXTURES / name, dst, ignore=skip)
         copies.append(dst)
     if _can_build_wheels():
-        cmd = [sys.executable, "-m", "pip", "install", "--no-deps", "--no-build-isolation", "--no-index",
-               "--disable-pip-version-check", "-q", "--target", str(target), *map(str, copies)]
+        cmd = [
+            sys.executable,
+            "-m",
+            "pip",
+            "install",
+            "--no-deps",
+            "--no-build-isolation",
+            "--no-index",
+            "--disable-pip-version-check",
+            "-q",
+            "--target",
+            str(target),
+            *map(str, copies),
+        ]
         res = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
         assert res.returncode == 0, res.stderr
         return "pip"
     for src in copies:
-        cmd = [sys.executable, "-c", "from setuptools import setup; setup()", "-q",
-               "egg_info", "--egg-base", str(target), "build_py", "--build-lib", str(target)]
+        cmd = [
+            sys.executable,
+            "-c",
+            "from setuptools import setup; setup()",
+            "-q",
+            "egg_info",
+            "--egg-base",
+            str(target),
+            "build_py",
+            "--build-lib",
+            str(target),
+        ]
         res = subprocess.run(cmd, capture_output=True, text=True, cwd=src, timeout=300)
         assert res.returncode == 0, res.stderr
     return "setuptools"
@@ -324,7 +358,7 @@ def doc_blocks() -> dict[str, str]:
 
 def test_robot_template_is_the_fixture() -> None:
     blocks = doc_blocks()
-    files = {k[len("file: "):]: v for k, v in blocks.items() if k.startswith("file: ")}
+    files = {k[len("file: ") :]: v for k, v in blocks.items() if k.startswith("file: ")}
     assert set(files) == {
         "tests/fixtures/thirdparty_plugin/pyproject.toml",
         "tests/fixtures/thirdparty_plugin/hccbench_acrobot_tp/__init__.py",

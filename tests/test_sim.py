@@ -58,10 +58,8 @@ def robot(request: pytest.FixtureRequest) -> Robot:
 
 
 def _fd_jacobians(plant: Plant, x: np.ndarray, u: np.ndarray, eps: float) -> tuple[np.ndarray, np.ndarray]:
-    A = np.column_stack([(plant.step(x + eps * e, u) - plant.step(x - eps * e, u)) / (2 * eps)
-                         for e in np.eye(x.size)])
-    B = np.column_stack([(plant.step(x, u + eps * e) - plant.step(x, u - eps * e)) / (2 * eps)
-                         for e in np.eye(u.size)])
+    A = np.column_stack([(plant.step(x + eps * e, u) - plant.step(x - eps * e, u)) / (2 * eps) for e in np.eye(x.size)])
+    B = np.column_stack([(plant.step(x, u + eps * e) - plant.step(x, u - eps * e)) / (2 * eps) for e in np.eye(u.size)])
     return A, B
 
 
@@ -138,8 +136,7 @@ ALPHA = 1e-3  # family-wise false-alarm probability of each statistical test ove
 def linear_robot() -> Robot:
     path = str(FIXTURES / "linear2.urdf")
     model = pin.buildModelFromUrdf(path)
-    return Robot(name="linear2", description="linear test plant", model=model, urdf_path=path,
-                 frames={"ee": "ee"})
+    return Robot(name="linear2", description="linear test plant", model=model, urdf_path=path, frames={"ee": "ee"})
 
 
 def exact_AB() -> tuple[np.ndarray, np.ndarray]:

@@ -319,9 +319,7 @@ def test_canned_optimum(backend: conic.SDPSolver, name: str) -> None:
 
 
 @pytest.mark.parametrize(("seed", "quadratic"), [(0, False), (1, False), (2, True)])
-def test_random_mixed_cones_agree_with_reference(
-    backend: conic.SDPSolver, seed: int, quadratic: bool
-) -> None:
+def test_random_mixed_cones_agree_with_reference(backend: conic.SDPSolver, seed: int, quadratic: bool) -> None:
     # reference: Clarabel at high accuracy; every back-end must also satisfy the KKT conditions itself
     prob = random_mixed(seed, quadratic)
     ref = solve_and_verify(ClarabelBackend(), prob, accuracy="high", tol=1e-8)

@@ -226,9 +226,15 @@ def test_dipc_paper_matches_the_paper() -> None:
     assert ee.eta == cart.eta == 0.99 and ee.eps is None and cart.eps is None
     assert (stack.kp, stack.kd, stack.damping) == (16.0, 8.0, (1e-4, 0.2))
     assert stack.hcc == {
-        "prestabilize": True, "margin": 0.95, "chance_margin": None, "preserve": True, "hierarchy": "auto",
+        "prestabilize": True,
+        "margin": 0.95,
+        "chance_margin": None,
+        "preserve": True,
+        "hierarchy": "auto",
         "chance": "lmax",
-        "chance_state": "full", "terminal_chance": False, "execution": "reconstruction",
+        "chance_state": "full",
+        "terminal_chance": False,
+        "execution": "reconstruction",
         "target": "reference",
     }
     # the same file by path gives the same stack
@@ -260,8 +266,12 @@ def test_metric_weights_are_the_inertia_at_the_mean(tmp_path: Path) -> None:
 
 def test_noise_model_limits_and_mismatch_keys(tmp_path: Path) -> None:
     src = _edit(PAPER_SRC, 'mode = "intensity"', 'mode = "intensity"\nmodel = "actuator"')
-    src = _edit(src, "[osc]", "[limits]\njoint_limits = true\njoint_eta = 0.9\n\n[mismatch]\nmass = 0.1\n"
-                "inertia = 0.2\nfriction = [0.5, 1.0, 1.5]\ndelay = 1\nseed = 7\n\n[osc]")
+    src = _edit(
+        src,
+        "[osc]",
+        "[limits]\njoint_limits = true\njoint_eta = 0.9\n\n[mismatch]\nmass = 0.1\n"
+        "inertia = 0.2\nfriction = [0.5, 1.0, 1.5]\ndelay = 1\nseed = 7\n\n[osc]",
+    )
     stack = load_task_file(_write(tmp_path, src))
     assert stack.noise_model == "actuator" and stack.joint_limits and stack.joint_eta == 0.9
     mm = stack.mismatch

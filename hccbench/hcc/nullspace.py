@@ -26,4 +26,3 @@ def nullspace_basis(J_higher: np.ndarray | None, Minv: np.ndarray, rcond: float 
     if J_higher is None or J_higher.shape[0] == 0:
         return np.eye(n)
     return sla.null_space(J_higher @ Minv, rcond=rcond)
-
