@@ -68,7 +68,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 from scipy import stats
 
-from hccbench.hcc.chi import chance_radii
+from hccbench.hcc.chance import stack_specs
 from hccbench.robot import TaskMapSpec
 
 if TYPE_CHECKING:
@@ -326,15 +326,6 @@ def _task_states(scenario: Scenario, run: ControllerRun) -> list[np.ndarray]:
     return scenario.task_states(run.rollouts.X)
 
 
-def _chance_setup(scenario: Scenario) -> tuple[list[float], bool]:
-    """Radii ``ε_i`` and whether the chance constraint is on positions only (``hcc.chance_state``)."""
-    st = scenario.stack
-    position = st.hcc.get("chance_state", "full") == "position"
-    dims = [t.dim if position else 2 * t.dim for t in st.tasks]
-    radii = chance_radii([t.eta for t in st.tasks], dims, [t.eps for t in st.tasks])
-    return radii, position
-
-
 def _moments_boot(pos: np.ndarray, idx: np.ndarray | None) -> tuple[np.ndarray | None, np.ndarray | None]:
     """Resampled means (B, n_i) and unbiased covariances (B, n_i, n_i) of positions (S', n_i) at ``idx``."""
     if idx is None:
@@ -492,7 +483,7 @@ def run_metrics(
 
     states = _task_states(scenario, run)
     targets = scenario.terminal_targets()
-    radii, position_only = _chance_setup(scenario)
+    specs = stack_specs(st)  # radii and constrained part of the task state, one rule (docs/method.md §4)
     ref_ok = ref is not None and ref.status == "ok" and ref.rollouts is not None
     ref_states = _task_states(scenario, ref) if ref_ok else None  # type: ignore[arg-type]
     errors: list[np.ndarray] = []
@@ -515,9 +506,9 @@ def run_metrics(
         out.put(f"{t}.e_mean", _f(e.mean()) if Su else None, _pair(t_interval(e, level)), CI_T)
 
         # chance constraints, stages 1..N
-        sel = xs[..., :ni] if position_only else xs
-        frac = chance_satisfaction(sel, radii[i])[1:] if Su else None
-        _chance_metrics(out, t, frac, Su, task.eta, radii[i], level)
+        sel = specs[i].select(xs)
+        frac = chance_satisfaction(sel, specs[i].eps)[1:] if Su else None
+        _chance_metrics(out, t, frac, Su, task.eta, specs[i].eps, level)
 
         # terminal covariance against the bound, promise kept
         _covariance_metrics(out, t, pos, task.sigma_d, Cb, level)

@@ -22,16 +22,12 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
 
 import numpy as np
 import pinocchio as pin
 
 from hccbench.robot import Robot
 from hccbench.sim import Plant
-
-if TYPE_CHECKING:
-    from hccbench.taskfile import TaskStack
 
 
 @dataclass(frozen=True)
@@ -137,14 +133,3 @@ def simulation_plant(plant: Plant, mismatch: Mismatch | None) -> Plant:
     return dataclasses.replace(
         plant, robot=robot, friction=friction_vector(mismatch, plant.n), delay=int(mismatch.delay)
     )
-
-
-def mismatched_stack(stack: TaskStack, fraction: float, seed: int = 0) -> TaskStack:
-    """``stack`` simulated with every link mass and inertia off by ``fraction`` (the ``robustness`` suite).
-
-    The stack keeps its other settings (its own friction and delay, if it states a mismatch) and is renamed
-    ``<name>-mm<percent>`` (e.g. ``panda_reach-mm10``) so that every level is its own row in a report.
-    """
-    base = stack.mismatch or Mismatch()
-    mm = dataclasses.replace(base, mass=float(fraction), inertia=float(fraction), seed=int(seed))
-    return stack.with_overrides(mismatch=mm, name=f"{stack.name}-mm{100 * fraction:g}")

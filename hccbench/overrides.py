@@ -2,61 +2,34 @@
 
 ``VALUE`` is read as a TOML value (``25``, ``2.5e-3``, ``true``, ``"daqp"``, ``[0.1, 0.2]``, ``{eps = 1e-9}``);
 anything that is not valid TOML is taken as a bare string (``--set hcc.chance=trace``). Every setting is checked
-against what the controller declares (:func:`declared_settings`) before any work: an unknown controller, an
-unknown key or a value of the wrong type is a :class:`~hccbench.errors.UsageError` (one line, exit 2) naming the
-bad value and the valid ones. Values that pass the type check are then checked by the controller's own
-constructor (allowed choices, ranges), which the harness runs once per (controller, settings) before any job.
-
-Everything a controller declares is read by ONE function, :func:`validate_setting` (through
-:func:`declared_settings`): today the per-controller ``SETTINGS`` name tuples (types unknown: the constructor
-checks the values), and for the controllers that declare no tuple yet (``osc``, ``hqp``) the names and types of the
-settings they read (:data:`INTERIM_TYPES`). When the controllers declare typed settings (a settings dataclass per
-controller and its validating function), :func:`validate_setting` calls that instead and the table goes.
+before any work by the controller's typed settings (its ``settings_type``, :func:`hccbench.settings.validate`:
+kind, allowed values, range): an unknown controller, an unknown key or a bad value is a
+:class:`~hccbench.errors.UsageError` (one line, exit 2) naming the bad value and the valid ones. There is one
+declaration per setting (the controller's settings dataclass) and one validating function; this module only
+parses the command line and prefixes the message with the ``--set`` item it came from.
 """
 
 from __future__ import annotations
 
 import tomllib
 from collections.abc import Iterable, Mapping
+from dataclasses import fields
 from typing import Any
 
 from hccbench import registry
 from hccbench.errors import UsageError
-
-# Interim: settings of the built-in controllers that have no ``SETTINGS`` tuple, with the Python type each is
-# read as (``float(s.get("kp", stack.kp))`` etc. in hccbench/controllers/osc.py and hqp.py). ``None``: any value.
-INTERIM_TYPES: dict[str, dict[str, type | None]] = {
-    "osc": {"kp": float, "kd": float, "damping": list, "posture_damping": float},
-    "hqp": {
-        "qp_solver": str,
-        "rho": float,
-        "kp": float,
-        "kd": float,
-        "qp_options": dict,
-        "rank_tol": float,
-        "damping": list,
-        "formulation": str,
-        "null_damping": float,
-    },
-}
-_TYPE_NAMES = {float: "a number", int: "an integer", bool: "true or false", str: "a string", list: "a list"}
-_TYPE_NAMES[dict] = "a table"
+from hccbench.settings import validate
 
 
-def declared_settings(name: str, cls: Any) -> dict[str, type | None]:
-    """The settings a controller declares: ``key -> Python type`` (``None``: checked by its constructor only).
+def declared_settings(name: str, cls: Any) -> tuple[str, ...]:
+    """The setting names a controller declares (the fields of its ``settings_type``; empty without one).
 
     Args:
-        name: Registered controller name.
+        name: Registered controller name (unused; kept for the message of callers).
         cls: The loaded controller class.
-
-    Returns:
-        The declared keys and their types; empty when the controller declares none.
     """
-    declared = getattr(cls, "SETTINGS", None)
-    if declared:
-        return {str(k): INTERIM_TYPES.get(name, {}).get(str(k)) for k in declared}
-    return dict(INTERIM_TYPES.get(name, {}))
+    st = getattr(cls, "settings_type", None)
+    return tuple(f.name for f in fields(st)) if st is not None else tuple(getattr(cls, "SETTINGS", ()))
 
 
 def parse_value(text: str) -> Any:
@@ -65,19 +38,6 @@ def parse_value(text: str) -> Any:
         return tomllib.loads(f"v = {text}")["v"]
     except tomllib.TOMLDecodeError:
         return text
-
-
-def _checked(where: str, value: Any, want: type | None) -> Any:
-    """``value`` converted to ``want`` (ints are numbers; bools are not), or a one-line UsageError."""
-    if want is None:
-        return value
-    if want is float and isinstance(value, int | float) and not isinstance(value, bool):
-        return float(value)
-    if want is int and isinstance(value, int) and not isinstance(value, bool):
-        return value
-    if want not in (float, int) and isinstance(value, want):
-        return value
-    raise UsageError(f"--set {where}: expected {_TYPE_NAMES.get(want, want.__name__)}, got {value!r}")
 
 
 def parse_set(items: Iterable[str]) -> dict[str, dict[str, Any]]:
@@ -100,7 +60,7 @@ def parse_set(items: Iterable[str]) -> dict[str, dict[str, Any]]:
 
 
 def validate_setting(name: str, cls: Any, key: str, value: Any) -> Any:
-    """One setting of one controller, checked against its declaration; returns the value to use.
+    """One setting of one controller, validated by the controller's typed settings; returns the value to use.
 
     Args:
         name: Registered controller name.
@@ -109,13 +69,17 @@ def validate_setting(name: str, cls: Any, key: str, value: Any) -> Any:
         value: Parsed value (:func:`parse_value`).
 
     Raises:
-        UsageError: An undeclared key (the message lists the declared ones) or a value of the wrong type.
+        UsageError: ``--set NAME.KEY: …`` with the settings' own one-line message (an unknown key with the valid
+            ones, a value of the wrong kind, outside its choices or failing its check).
     """
-    declared = declared_settings(name, cls)
-    if key not in declared:
-        valid = ", ".join(sorted(declared)) or "none"
-        raise UsageError(f"--set {name}.{key}: controller '{name}' has no setting '{key}' (valid: {valid})")
-    return _checked(f"{name}.{key}", value, declared[key])
+    st = getattr(cls, "settings_type", None)
+    if st is None:
+        raise UsageError(f"--set {name}.{key}: controller '{name}' declares no settings")
+    try:
+        checked = getattr(validate(st, {key: value}, name), key)
+    except UsageError as e:
+        raise UsageError(f"--set {name}.{key}: {e}") from None
+    return list(checked) if isinstance(checked, tuple) else checked  # settings stay JSON-shaped (cell keys)
 
 
 def check_used(settings: Mapping[str, Mapping[str, Any]], selected: Iterable[str]) -> None:

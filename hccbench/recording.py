@@ -51,7 +51,8 @@ import numpy as np
 from hccbench import style
 from hccbench.errors import UsageError
 from hccbench.fmt import num, number
-from hccbench.hcc.chi import chance_radii, chi2_quantile
+from hccbench.hcc.chance import stack_specs
+from hccbench.hcc.chi import chi2_quantile
 from hccbench.robot import Robot, TaskMapSpec
 
 if TYPE_CHECKING:
@@ -438,13 +439,6 @@ def _log_task_series(
                 )
 
 
-def _chance_state(scenario: Scenario, i: int, z: np.ndarray) -> np.ndarray:
-    """The part of the task state the chance constraint is on: full ``[g; J q̇]`` or positions only."""
-    if scenario.stack.hcc.get("chance_state", "full") == "position":
-        return z[..., : scenario.stack.tasks[i].dim]
-    return z
-
-
 def _log_stage_metrics(
     rec: rr.RecordingStream,
     scenario: Scenario,
@@ -454,15 +448,14 @@ def _log_stage_metrics(
 ) -> None:
     """``/metrics/<task>/{satisfaction,distance}/<controller>`` per stage, and the level η."""
     tasks = scenario.stack.tasks
-    full = scenario.stack.hcc.get("chance_state", "full") != "position"
-    dims = [(2 if full else 1) * t.dim for t in tasks]
-    eps = chance_radii([t.eta for t in tasks], dims, [t.eps for t in tasks])
+    specs = stack_specs(scenario.stack)  # radii and constrained part of the task state (docs/method.md §4)
+    eps = [s.eps for s in specs]
     K = scenario.N + 1
     for i, task in enumerate(tasks):
         root = f"/metrics/{slug(task.name)}"
         _series(rec, f"{root}/satisfaction/eta", np.full(K, task.eta), times, GOAL_RGB, f"η = {task.eta:g}", 1.0)
         for st in (s for s in stats if s.spread):
-            z = _chance_state(scenario, i, st.task_states[i][st.valid])
+            z = specs[i].select(st.task_states[i][st.valid])
             _series(
                 rec,
                 f"{root}/satisfaction/{st.slug}",

@@ -38,6 +38,7 @@ Adding a stack to a suite is one line in :data:`DEFAULT_STACKS` (or the suite's 
 
 from __future__ import annotations
 
+import dataclasses
 import os
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -47,7 +48,7 @@ from typing import Any
 from hccbench import registry
 from hccbench.errors import UnknownPluginError, UsageError
 from hccbench.labels import NOISE_FREE_LABEL, REFERENCE_CONTROLLER, cell_label
-from hccbench.mismatch import mismatched_stack
+from hccbench.mismatch import Mismatch
 from hccbench.overrides import check_used, declared_settings, parse_set
 from hccbench.taskfile import TaskStack, resolve_task
 
@@ -290,6 +291,17 @@ def all_robots_suite() -> Suite:
         tuple(entries),
         ctrls,
     )
+
+
+def mismatched_stack(stack: TaskStack, fraction: float, seed: int = 0) -> TaskStack:
+    """``stack`` simulated with every link mass and inertia off by ``fraction`` (the ``robustness`` suite).
+
+    The stack keeps its other settings (its own friction and delay, if it states a mismatch) and is renamed
+    ``<name>-mm<percent>`` (e.g. ``panda_reach-mm10``) so that every level is its own row in a report.
+    """
+    base = stack.mismatch or Mismatch()
+    mm = dataclasses.replace(base, mass=float(fraction), inertia=float(fraction), seed=int(seed))
+    return stack.with_overrides(mismatch=mm, name=f"{stack.name}-mm{100 * fraction:g}")
 
 
 def robustness_suite() -> Suite:

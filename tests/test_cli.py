@@ -217,8 +217,8 @@ def test_set_values_are_toml_and_checked_against_the_declaration():
     ("args", "needle"),
     [
         (["--set", "nosuch.kp=1"], "controller 'nosuch' is not registered"),
-        (["--set", "osc.nosuch=1"], "controller 'osc' has no setting 'nosuch' (valid: "),
-        (["--set", "osc.kp=[1, 2]"], "--set osc.kp: expected a number, got [1, 2]"),
+        (["--set", "osc.nosuch=1"], "controller 'osc': unknown setting 'nosuch' (valid: "),
+        (["--set", "osc.kp=[1, 2]"], "--set osc.kp: controller 'osc': kp must be a positive number, got [1, 2]"),
         (["--scheduler", "127.0.0.1:8786"], "needs --executor dask"),
         (["--out", "FILE"], "is a file, not a directory"),
     ],

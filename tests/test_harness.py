@@ -84,10 +84,22 @@ def _main(argv: list[str], capsys) -> tuple[int, str]:
         # --set: unknown controller, unknown key, wrong type, malformed, a controller the run does not compare,
         # and a value the controller's own check rejects
         (["run", "--suite", "smoke", "--set", "osx.kp=25"], "controller 'osx' is not registered"),
-        (["run", "--suite", "smoke", "--set", "osc.kq=25"], "controller 'osc' has no setting 'kq' (valid: damping, kd"),
-        (["run", "--suite", "smoke", "--set", "osc.kp=fast"], "--set osc.kp: expected a number, got 'fast'"),
-        (["run", "--suite", "smoke", "--set", "osc.kp=true"], "--set osc.kp: expected a number, got True"),
-        (["run", "--suite", "smoke", "--set", "hqp.damping=1"], "--set hqp.damping: expected a list, got 1"),
+        (
+            ["run", "--suite", "smoke", "--set", "osc.kq=25"],
+            "--set osc.kq: controller 'osc': unknown setting 'kq' (valid: kp, kd, damping, posture_damping)",
+        ),
+        (
+            ["run", "--suite", "smoke", "--set", "osc.kp=fast"],
+            "--set osc.kp: controller 'osc': kp must be a positive number, got 'fast'",
+        ),
+        (
+            ["run", "--suite", "smoke", "--set", "osc.kp=true"],
+            "--set osc.kp: controller 'osc': kp must be a positive number, got True",
+        ),
+        (
+            ["run", "--suite", "smoke", "--set", "hqp.damping=1"],
+            "--set hqp.damping: controller 'hqp': damping must be a list of numbers",
+        ),
         (["run", "--suite", "smoke", "--set", "osc.kp"], "--set 'osc.kp': expected CONTROLLER.KEY=VALUE"),
         (["run", "--suite", "smoke", "--set", "hcc.chance=trace"], "controller 'hcc' is not in this run"),
         (
@@ -147,13 +159,13 @@ def test_expansion_filters_and_solver_multiplication():
     assert len(plans) == len([p for p in base if p.stack.name == "dipc_paper"])
     seeds = suites.expand(suite, suites.Filters(tasks=["dipc_paper"], seeds=[5, 6, 7], samples=3, horizon=4))
     assert [(p.seed, p.samples, p.stack.horizon) for p in seeds] == [(5, 3, 4), (6, 3, 4), (7, 3, 4)]
-    # --sdp-time-limit reaches the controllers that declare a time_limit setting, the others get a note
+    # --sdp-time-limit reaches the controllers that declare a time_limit setting (every built-in SDP user)
     notes: list[str] = []
     p = suites.expand(suite, suites.Filters(tasks=["dipc_paper"], sdp_time_limit=2.0), notes)[0]
     by = {c.label: c for c in p.cells}
     assert by["hcc[clarabel]{time_limit=2}"].settings == {"time_limit": 2.0}
-    suites.expand(suite, suites.Filters(tasks=["dipc_paper"], controllers=["hcc-sf"], sdp_time_limit=2.0), notes)
-    assert any("hcc-sf" in n and "ignored" in n for n in notes)
+    p = suites.expand(suite, suites.Filters(tasks=["dipc_paper"], controllers=["hcc-sf"], sdp_time_limit=2.0), notes)
+    assert [c.settings for c in p[0].cells if c.controller == "hcc-sf"] == [{"time_limit": 2.0}] and not notes
 
 
 def test_solver_multiplies_only_controllers_that_solve_with_it():

@@ -70,10 +70,8 @@ class HCCSFSettings:
     chance_margin: float | None = chance_margin_option()
     objective_scale: float | None = option(None, "objective divisor (None: automatic)", kind="float",
                                            check=positive, what="a positive number")  # fmt: skip
-    # accepted but not declared to the harness, so that --sdp-time-limit keeps being reported as ignored for
-    # hcc-sf (tests/test_harness.py asserts that note); declaring it is a one-word change once that test changes
     time_limit: float | None = option(None, "seconds for the whole stack", kind="float", check=positive,
-                                      what="a positive number of seconds", declared=False)  # fmt: skip
+                                      what="a positive number of seconds")  # fmt: skip
 
     def sdp_options(self) -> SDPOptions:
         """The method settings of :mod:`hccbench.hcc.perstage.sdp`."""
