@@ -323,6 +323,17 @@ def build_parser() -> argparse.ArgumentParser:
     prep = sub.add_parser("report", help="write DIR/report.md (and plots) from a results store")
     prep.add_argument("dir", nargs="?", default=DEFAULT_OUT, help=f"output directory of a run (default {DEFAULT_OUT})")
     prep.add_argument("--format", choices=["md", "html"], default="md")
+    prep.add_argument(
+        "--template",
+        default="sweep",
+        help="report template: 'sweep' (DIR/report.md) or a study's (e.g. 'paper', written to --out)",
+    )
+    prep.add_argument("--out", default=None, help="report directory of a study template (e.g. reports/paper)")
+    prep.add_argument(
+        "--allow-dirty",
+        action="store_true",
+        help="study templates: render from a modified work tree (recorded as '+dirty', with a banner)",
+    )
     prep.set_defaults(func=cmd_report)
 
     pe = sub.add_parser("export", help="export DIR/results.sqlite to CSV or Parquet")

@@ -30,7 +30,7 @@ from hccbench.metrics import compute_metrics
 from hccbench.results import ControllerRun
 from hccbench.scenario import Scenario, build_scenario
 from hccbench.sim import Rollouts, rollout
-from hccbench.store import CLIPPED_KEY
+from hccbench.store import CLIPPED_KEY, PRED_COV_PREFIX, PRED_MEAN_PREFIX, STAGE_COV_PREFIX, STAGE_MEAN_PREFIX
 from hccbench.taskfile import TaskStack
 
 
@@ -84,7 +84,8 @@ class CellOutcome:
         prepare_time: Seconds in ``prepare``.
         sim_time: Seconds of rollouts.
         terminal: Per task, the (S', n_i) terminal task positions of every run that did not diverge, and under
-            :data:`hccbench.store.CLIPPED_KEY` the (S, N) clipped torque components of every run.
+            :data:`hccbench.store.CLIPPED_KEY` the (S, N) clipped torque components of every run, and the
+            per-stage summaries of :func:`stage_summaries` under their reserved names.
     """
 
     status: str
@@ -246,6 +247,31 @@ def _prediction_summary(run: ControllerRun) -> dict[str, Any]:
     }
 
 
+def stage_summaries(run: ControllerRun, tasks: Sequence[Any]) -> dict[str, np.ndarray]:
+    """Per-stage mean and covariance of every task state, Monte-Carlo and linear prediction (2-D arrays).
+
+    Over the runs that did not diverge (docs/method.md 7), for each task ``i`` with state ``x_{i,τ} = [ϑ; J q̇]``
+    (``d = 2 n_i``): ``μ̂_τ = (1/S') Σ_s x^{(s)}_{i,τ}`` as (N+1, d) and the unbiased ``Σ̂_τ`` flattened to
+    (N+1, d²) (zeros when S' < 2), and the linear model's predicted ``μ_τ``, ``Σ_τ`` where the controller has
+    them. Keys: the reserved names of :mod:`hccbench.store` (``STAGE_MEAN_PREFIX + task`` etc.).
+    """
+    out: dict[str, np.ndarray] = {}
+    keep = ~np.asarray(run.rollouts.diverged, dtype=bool) if run.rollouts is not None else None
+    for t, xs in zip(tasks, run.task_states or [], strict=False):
+        x = np.asarray(xs, dtype=float)[keep]
+        n_st, d = x.shape[1], x.shape[2]
+        mean = x.mean(axis=0) if x.shape[0] else np.full((n_st, d), np.nan)
+        dev = x - mean
+        cov = np.einsum("sti,stj->tij", dev, dev) / (x.shape[0] - 1) if x.shape[0] >= 2 else np.zeros((n_st, d, d))
+        out[STAGE_MEAN_PREFIX + t.name] = np.ascontiguousarray(mean)
+        out[STAGE_COV_PREFIX + t.name] = np.ascontiguousarray(cov.reshape(n_st, d * d))
+    for name, p in run.predictions.items():
+        m, c = np.asarray(p.mean, dtype=float), np.asarray(p.cov, dtype=float)
+        out[PRED_MEAN_PREFIX + name] = np.ascontiguousarray(m)
+        out[PRED_COV_PREFIX + name] = np.ascontiguousarray(c.reshape(c.shape[0], -1))
+    return out
+
+
 def summarize(comp: Comparison) -> dict[str, CellOutcome]:
     """Compact outcome per run label (metrics, diagnostics, terminal positions)."""
     out: dict[str, CellOutcome] = {}
@@ -261,6 +287,7 @@ def summarize(comp: Comparison) -> dict[str, CellOutcome]:
                 terminal[t.name] = np.ascontiguousarray(xs[keep, -1, : t.dim], dtype=float)
         if run.status == "ok" and run.rollouts is not None:  # every run (the clip metrics count all S)
             terminal[CLIPPED_KEY] = np.asarray(run.rollouts.clipped, dtype=float)
+            terminal.update(stage_summaries(run, tasks))
         out[run.label] = CellOutcome(
             run.status,
             run.message,

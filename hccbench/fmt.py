@@ -86,3 +86,15 @@ def squared(unit: str) -> str:
 def fraction(k: int, n: int) -> str:
     """``k/n``, e.g. diverged runs ``0/16``."""
     return f"{int(k)}/{int(n)}"
+
+
+def given(v: Any) -> str:
+    """A quoted value as it was typed (e.g. a paper's published number, ``6557.8``), not rounded to :data:`SIG`.
+
+    For numbers that are data of the report rather than measurements: integers exactly, floats in their shortest
+    round-trip form (``repr``), ``–`` for None/NaN.
+    """
+    if isinstance(v, bool | np.bool_) or v is None or isinstance(v, int | np.integer):
+        return number(v)
+    f = _finite(v)
+    return MISSING if f is None else repr(float(f))

@@ -1,46 +1,57 @@
-"""The paper reproduction: Table I side by side with the published numbers, Fig. 1 and Fig. 2.
+"""The paper reproduction, a study on the harness: Table I next to the published numbers, Fig. 1 and Fig. 2.
 
-``python -m hccbench.paper --samples 1000 --seed 0 --out reports/paper [--solver clarabel]`` runs one
-comparison on the paper scenario ``dipc_paper`` with common random numbers (one noise bank for every
-controller, :func:`hccbench.evaluate.evaluate`): OSC without noise (the reference rollout ``scenario.X_ref``),
-OSC with noise, ``hcc`` with noise (the paper's history-feedback formulation, always present) and, as an
-extra column when it solves, ``hcc-sf`` (the per-stage formulation of docs/method.md section 11). It then writes
-``OUT/README.md``, ``OUT/table1.json``, ``OUT/fig1_tasks.png`` and ``OUT/fig2_terminal.png``
-(:func:`write_paper_report`).
+The study is the suite ``paper`` (:func:`hccbench.suites.paper_suite`) plus the template
+``hccbench/templates/paper.md``::
 
-Every number of the report is computed from the runs, except the paper's published values, which are kept
-in :data:`PAPER_TABLE_I` (source: Table I and the text of section IV of the seed paper). Statistics are
-those of :func:`hccbench.metrics.compute_metrics` (terminal stage ``τ = N``, runs that did not diverge):
+    hccbench run --suite paper --out runs/paper                              # cells in runs/paper/results.sqlite
+    hccbench report runs/paper --template paper --out reports/paper          # README.md, table1.json, figures
+
+(``python -m hccbench.paper`` runs both). The suite compares, on one noise bank per stack (common random numbers,
+:func:`hccbench.evaluate.evaluate`), on ``dipc_paper``: OSC without noise (the reference rollout, ``osc w/o``),
+OSC with noise, ``hcc`` (the paper's history-feedback formulation) and ``hcc-sf`` (the per-stage formulation of
+docs/method.md 11, an extra column); on ``dipc_paper_calibrated`` (OSC gains calibrated to the paper's OSC w/o
+means, :mod:`hccbench.calibration`): OSC w/o, OSC w/ and ``hcc`` solved on that calibrated reference.
+
+Every number of the report comes from the store (metrics, solver diagnostics, terminal samples and the per-stage
+summaries of :func:`hccbench.evaluate.stage_summaries`), except the paper's published values, kept in
+:data:`PAPER_TABLE_I` (source: Table I and the text of section IV of the seed paper), and the noise-floor check
+of erratum E12 (:func:`per_step_reading`: a property of the task file, computed when the report is rendered).
+Statistics are those of :func:`hccbench.metrics.compute_metrics` (terminal stage ``τ = N``, runs that did not
+diverge):
 
 * terminal mean per axis ``μ̂ = (1/S') Σ_s ϑ^{(s)}_N`` with a Student-t interval;
 * L2 error ``‖μ̂ − ϑ^goal‖₂`` (Table I) and ``‖μ̂ − μ^d_N‖₂`` (to the HCC target), percentile bootstrap;
 * unbiased variance per axis with a chi-square interval;
 * ``Ratio = 100 · var(HCC w/) / var(OSC w/)`` %, paired percentile bootstrap (same runs, same indices);
 * ``ours/paper`` per cell is the plain quotient of the two point values (no interval: the paper gives none).
+
+Numbers are printed by :mod:`hccbench.fmt`, JSON written by :mod:`hccbench.jsonable`, the provenance block is
+:func:`hccbench.report_sections.provenance_blocks` of the run's recorded environment.
 """
 
 from __future__ import annotations
 
 import argparse
-import json
 import math
+import string
 import sys
-import time
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 
 from hccbench import provenance
+from hccbench.calibration import CALIBRATED_TASK, CALIBRATION_TOL, PAPER_OSC_WO
+from hccbench.document import Block, from_template, load_template, render_markdown
 from hccbench.errors import HccbenchError, UsageError
+from hccbench.fmt import MISSING, given, num
 from hccbench.hcc.report import SolveReport
-
-if TYPE_CHECKING:
-    from hccbench.results import ControllerRun
-    from hccbench.scenario import Scenario
-    from hccbench.taskfile import TaskStack
+from hccbench.jsonable import dumps
+from hccbench.labels import NOISE_FREE_LABEL
+from hccbench.scenario import Scenario
+from hccbench.taskfile import TaskStack
 
 # ---------------------------------------------------------------------------------------------------------
 # The paper's published values: the ONLY typed-in numbers of this module.
@@ -74,39 +85,247 @@ PAPER_TABLE_I: dict[str, Any] = {
     "platform": "MATLAB + CVX + MOSEK, laptop with a 3.4 GHz Intel Core i7",
 }
 
-COLUMNS = ("OSC w/o", "OSC w/", "HCC w/", "HCC-SF w/")  # our columns; HCC-SF w/ is an extra
-MAIN_COLUMNS = ("OSC w/o", "OSC w/", "HCC w/")
+PAPER_TASK = "dipc_paper"
+TEMPLATE = "paper"
 PAPER_AXES = {1: ("x", "y"), 2: ("x",)}  # the paper's axis names (task 1 "y" is our height axis "z")
-_COLORS = {"OSC w/o": "black", "OSC w/": "tab:red", "HCC w/": "tab:blue", "HCC-SF w/": "tab:green"}
 ELLIPSE_LEVEL = 0.95  # probability mass of the Σ^d ellipse drawn in Fig. 2 (N(μ^d, Σ^d))
+PAPER_SDP_TIMES = "809.4 s and 188.4 s"
+
+
+@dataclass(frozen=True)
+class ColumnSpec:
+    """One column of our Table I: which store cell fills it and which paper column it is compared with.
+
+    Attributes:
+        name: Column name in the report and in the cell keys of ``table1.json``.
+        task: Stack name of the cell.
+        controller: Controller of the cell (``NOISE_FREE_LABEL`` for the noise-free reference).
+        paper: The paper's column its values are compared with.
+        note: Note on every cell of the column ("" for the paper's own columns).
+        color: Plot colour.
+    """
+
+    name: str
+    task: str
+    controller: str
+    paper: str
+    note: str = ""
+    color: str = "black"
+
+
+COLUMN_SPECS: tuple[ColumnSpec, ...] = (
+    ColumnSpec("OSC w/o", PAPER_TASK, NOISE_FREE_LABEL, "OSC w/o", color="black"),
+    ColumnSpec("OSC w/", PAPER_TASK, "osc", "OSC w/", color="tab:red"),
+    ColumnSpec("HCC w/", PAPER_TASK, "hcc", "HCC w/", color="tab:blue"),
+    ColumnSpec("HCC-SF w/", PAPER_TASK, "hcc-sf", "HCC w/", "extra column; paper value is its HCC w/", "tab:green"),
+    ColumnSpec("OSC w/o (calibrated)", CALIBRATED_TASK, NOISE_FREE_LABEL, "OSC w/o", "calibrated OSC gains", "0.4"),
+    ColumnSpec("OSC w/ (calibrated)", CALIBRATED_TASK, "osc", "OSC w/", "calibrated OSC gains", "tab:orange"),
+    ColumnSpec(
+        "HCC w/ (calibrated reference)",
+        CALIBRATED_TASK,
+        "hcc",
+        "HCC w/",
+        "hcc on the calibrated OSC reference",
+        "tab:purple",
+    ),
+)
+# (ratio column, the column whose var_ratio metrics it shows, note): each ratio is against the OSC w/ of its stack
+RATIO_SPECS: tuple[tuple[str, str, str], ...] = (
+    ("Ratio", "HCC w/", ""),
+    ("Ratio (HCC-SF)", "HCC-SF w/", "extra; paper value is its HCC/OSC ratio"),
+    ("Ratio (calibrated)", "HCC w/ (calibrated reference)", "HCC (calibrated reference) / OSC w/ (calibrated)"),
+)
+MAIN_COLUMNS = ("OSC w/o", "OSC w/", "HCC w/")
+FIGURE_COLUMNS = ("OSC w/o", "OSC w/", "HCC w/", "HCC-SF w/")  # Fig. 1 and 3: the paper stack's columns
+SPEC_BY_NAME = {s.name: s for s in COLUMN_SPECS}
+
+# Sentences whose wording depends on the data (the rest of the prose is in templates/paper.md).
+HV_MORE = string.Template(
+    "By this per-run measure HCC w/ violates the hierarchy *more* often than OSC w/. The errors are normalised by "
+    "each task's own bound: OSC w/ misses both bounds, the lower task much more (E e = ${e1o} vs ${e2o}), whereas "
+    "HCC w/ keeps the lower task inside its bound and misses the higher one on the nonlinear plant (E e = ${e1h} vs "
+    "${e2h}; promise kept ratios in 3.3). The linear-model solution ranks the tasks correctly (both bounds met); the "
+    "nonlinear execution of task 1 is what loses it."
+)
+HV_LESS = string.Template(
+    "By this per-run measure HCC w/ violates the hierarchy less often than OSC w/ (E e = ${e1h} vs ${e2h} for HCC "
+    "w/, ${e1o} vs ${e2o} for OSC w/)."
+)
+OSC_DIVERGED = string.Template(
+    "${n} of the OSC w/ runs diverged (|x| > 10³ or non-finite) and are excluded from its statistics (docs/method.md "
+    "7) and from the paired ratios; including them would only raise OSC's variance, so the OSC w/ variances are "
+    "lower bounds and our ratios upper bounds in that respect."
+)
+PER_STEP_HCC = string.Template(
+    "The `hcc` solve on that stack (loader check skipped) returns status `${status}` after ${seconds} s (${message})."
+)
+LOAD = string.Template(
+    "The machine is shared (2 cores; 1-min load average ${load} when the run started), so wall times are upper "
+    "bounds for an idle machine."
+)
+NOT_FULL = string.Template("**Not the full paper configuration:** ${what}.")
+
+
+# ============================================================================================ store data
+@dataclass
+class Column:
+    """The store cell behind one report column.
+
+    Attributes:
+        spec: The column.
+        cell: The store row (:meth:`hccbench.store.Store.cells`: label, status, error, metrics, info, times).
+        terminal: Terminal task positions (S', n_i) per task, runs that did not diverge.
+        stages: Per-stage summaries (:meth:`hccbench.store.Store.stage_summaries`).
+    """
+
+    spec: ColumnSpec
+    cell: dict[str, Any]
+    terminal: dict[str, np.ndarray] = field(default_factory=dict)
+    stages: dict[str, dict[str, np.ndarray]] = field(default_factory=dict)
+
+    @property
+    def ok(self) -> bool:
+        """Status ``ok``."""
+        return self.cell.get("status") == "ok"
+
+    @property
+    def metrics(self) -> dict[str, Any]:
+        """:func:`hccbench.metrics.compute_metrics` of the cell."""
+        return self.cell.get("metrics") or {}
+
+    @property
+    def info(self) -> dict[str, Any]:
+        """The cell's diagnostics (the controller's solve report)."""
+        return self.cell.get("info") or {}
+
+
+@dataclass
+class PaperData:
+    """Everything the paper report shows, read from one store.
+
+    Attributes:
+        scenarios: Scenario per stack name (rebuilt from the task files; checked against the cells' configuration).
+        columns: Columns with a successful cell, by column name.
+        failed: Columns whose cell failed.
+        run: The ``runs`` row of the run that planned these cells (argv, settings, environment, times).
+        samples: Monte-Carlo runs per controller.
+        seed: Noise-bank seed.
+        solver: SDP back-end of the HCC cells.
+    """
+
+    scenarios: dict[str, Scenario]
+    columns: dict[str, Column]
+    failed: list[Column]
+    run: dict[str, Any]
+    samples: int
+    seed: int
+    solver: str
+
+    @property
+    def scenario(self) -> Scenario:
+        """The paper stack's scenario."""
+        return self.scenarios[PAPER_TASK]
+
+
+def _stack_for(task: str, cfg: Mapping[str, Any]) -> TaskStack:
+    """The registered stack ``task`` with the overrides that make its configuration equal ``cfg`` (or an error)."""
+    from hccbench.store import canonical_json
+    from hccbench.taskfile import resolve_task
+
+    stack = resolve_task(task)
+    over: dict[str, Any] = {}
+    if cfg.get("horizon") is not None and int(cfg["horizon"]) != stack.horizon:
+        over["horizon"] = int(cfg["horizon"])
+    if isinstance(cfg.get("hcc"), Mapping) and dict(cfg["hcc"]) != dict(stack.hcc):
+        over["hcc"] = dict(cfg["hcc"])
+    stack = stack.with_overrides(**over) if over else stack
+    mine = stack.config()
+    if canonical_json(mine) != canonical_json(dict(cfg)):
+        diff = sorted(k for k in set(mine) | set(cfg) if canonical_json(mine.get(k)) != canonical_json(cfg.get(k)))
+        raise UsageError(
+            f"the store's cells of task '{task}' were computed for another configuration (differs in: "
+            f"{', '.join(diff)}); run the suite again (`hccbench run --suite paper --out DIR`)"
+        )
+    return stack
+
+
+def load_paper_data(directory: str | Path) -> PaperData:
+    """Read the cells of the last ``paper`` run of a store and rebuild their scenarios.
+
+    Raises:
+        UsageError: No store, no run of the paper stack in it, or cells computed for another configuration of a
+            task file than the one installed (a stale store).
+    """
+    from hccbench.scenario import build_scenario
+    from hccbench.store import Store
+
+    d = Path(directory)
+    store = Store.open_readonly(d)
+    if store is None:
+        raise UsageError(f"no results store in '{d}' (run `hccbench run --suite paper --out {d}` first)")
+    try:
+        runs = store.runs()
+        plan = next(
+            (
+                r
+                for r in reversed(runs)
+                if PAPER_TASK in ((r.get("settings") or {}).get("plan") or {}).get("stacks", {})
+            ),
+            None,
+        )
+        if plan is None:
+            raise UsageError(
+                f"the store in '{d}' has no run of task '{PAPER_TASK}' (run `hccbench run --suite paper --out {d}`)"
+            )
+        stacks = plan["settings"]["plan"]["stacks"]
+        want = {
+            t: (int(s["horizon"]), int(min(s["seeds"])), int(s["samples"][0]))
+            for t, s in stacks.items()
+            if t in (PAPER_TASK, CALIBRATED_TASK)
+        }
+        cells = [
+            c for c in store.cells() if c["task"] in want and (c["horizon"], c["seed"], c["samples"]) == want[c["task"]]
+        ]
+        scenarios: dict[str, Scenario] = {}
+        robot = None
+        for t in want:
+            mine = [c for c in cells if c["task"] == t]
+            if not mine:
+                continue
+            stack = _stack_for(t, mine[0]["config"]["stack"])
+            scenarios[t] = build_scenario(stack, robot=robot)
+            robot = scenarios[t].robot
+        columns: dict[str, Column] = {}
+        failed: list[Column] = []
+        for spec in COLUMN_SPECS:
+            cell = next((c for c in cells if _fills(spec, c)), None)
+            if cell is None:
+                continue
+            col = Column(spec, cell)
+            if col.ok:
+                col.terminal = store.terminal(cell["cell_key"])
+                col.stages = store.stage_summaries(cell["cell_key"])
+                columns[spec.name] = col
+            else:
+                failed.append(col)
+    finally:
+        store.close()
+    if PAPER_TASK not in scenarios:
+        raise UsageError(f"the store in '{d}' has no cell of task '{PAPER_TASK}'")
+    h = columns.get("HCC w/") or next((c for c in failed if c.spec.name == "HCC w/"), None)
+    samples, seed = want[PAPER_TASK][2], want[PAPER_TASK][1]
+    return PaperData(scenarios, columns, failed, plan, samples, seed, str(h.cell["solver"]) if h else "")
+
+
+def _fills(spec: ColumnSpec, cell: Mapping[str, Any]) -> bool:
+    if cell["task"] != spec.task:
+        return False
+    if spec.controller == NOISE_FREE_LABEL:
+        return cell["label"] == NOISE_FREE_LABEL
+    return cell["controller"] == spec.controller and cell["label"] != NOISE_FREE_LABEL
 
 
 # ============================================================================================ small helpers
-def fmt_num(v: Any, digits: int = 4) -> str:
-    """Deterministic number format of the report: ``digits`` significant digits, ``–`` for None/NaN."""
-    if v is None:
-        return "–"
-    if isinstance(v, bool):
-        return "yes" if v else "no"
-    if isinstance(v, int | np.integer):
-        return str(int(v))
-    x = float(v)
-    if not math.isfinite(x):
-        return "–"
-    if x == 0.0:
-        return "0"
-    if abs(x) >= 1e5 or abs(x) < 1e-4:
-        return f"{x:.{digits - 1}e}"
-    return f"{x:.{digits}g}"
-
-
-def fmt_ci(ci: Any, digits: int = 4) -> str:
-    """``[lo, hi]`` of a confidence interval, ``–`` when there is none."""
-    if ci is None or ci[0] is None or ci[1] is None:
-        return "–"
-    return f"[{fmt_num(ci[0], digits)}, {fmt_num(ci[1], digits)}]"
-
-
 def ratio(ours: float | None, paper: float | None) -> float | None:
     """``ours / paper`` (None when either is missing or the paper's value is zero)."""
     if ours is None or paper is None or paper == 0 or not math.isfinite(float(ours)):
@@ -114,33 +333,44 @@ def ratio(ours: float | None, paper: float | None) -> float | None:
     return float(ours) / float(paper)
 
 
-def column_of(run: ControllerRun) -> str | None:
-    """Report column of a run: ``OSC w/o``, ``OSC w/``, ``HCC w/``, ``HCC-SF w/`` (None: not shown)."""
-    if run.controller == "osc":
-        return "OSC w/" if run.noise else "OSC w/o"
-    if run.controller == "hcc" and run.noise:
-        return "HCC w/"
-    if run.controller == "hcc-sf" and run.noise:
-        return "HCC-SF w/"
-    return None
+def _mat(m: Any) -> str:
+    if m is None:
+        return MISSING
+    a = np.atleast_2d(np.asarray(m, dtype=float))
+    return "[" + "; ".join(", ".join(num(x) for x in row) for row in a) + "]"
 
 
-def terminal_positions(scenario: Scenario, run: ControllerRun, task: int) -> np.ndarray:
-    """Terminal task positions ``ϑ_{i,N}`` (S', n_i) of the runs that did not diverge (0-based task)."""
-    t = scenario.stack.tasks[task]
-    xs = run.task_states[task] if run.task_states else scenario.task_states(run.rollouts.X)[task]
-    keep = ~np.asarray(run.rollouts.diverged, dtype=bool)
-    return np.asarray(xs, dtype=float)[keep, -1, : t.dim]
+def _given(v: Sequence[float]) -> str:
+    """``[a, b, ...]`` of typed-in values (task-file gains, the paper's numbers), as typed."""
+    return "[" + ", ".join(given(x) for x in v) + "]"
 
 
-def _loadavg() -> list[float] | None:
-    """1, 5, 15-minute load averages (None where the OS has none)."""
-    import os
+def _ord(i: int) -> str:
+    return {1: "1st", 2: "2nd", 3: "3rd"}.get(i, f"{i}th")
 
-    try:
-        return [float(x) for x in os.getloadavg()]
-    except (OSError, AttributeError):
-        return None
+
+def _metric_key(stack: TaskStack, task: int, quantity: str, axis: int | None) -> str:
+    """``compute_metrics`` key of a Table I quantity (task 1-based)."""
+    from hccbench.metrics import axis_names
+
+    t = stack.tasks[task - 1]
+    if quantity == "l2_goal":
+        return f"{t.name}.l2_goal"
+    ax = axis_names(t.map)[axis or 0]
+    return f"{t.name}.{quantity}_{ax}"
+
+
+def _row_label(task: int, quantity: str, axis: int | None) -> str:
+    names = {"mean": "mean", "l2_goal": "L2 error", "var": "variance"}
+    ax = "" if axis is None else " " + PAPER_AXES[task][axis]
+    return f"{_ord(task)} task {names[quantity]}{ax}"
+
+
+def _value(metrics: Mapping[str, Any], key: str) -> tuple[float | None, list[float | None] | None, str]:
+    v = metrics.get(key)
+    ci = metrics.get(key + ".ci")
+    method = metrics.get(key + ".ci_method") or ""
+    return (None if v is None else float(v)), ci, str(method)
 
 
 # ============================================================================================ Table I cells
@@ -151,13 +381,13 @@ class Cell:
     Attributes:
         key: Unique id, e.g. ``"task1.var_x|HCC w/"``.
         row: Human row label, e.g. ``"1st task variance x"``.
-        column: ``OSC w/o``, ``OSC w/``, ``HCC w/``, ``HCC-SF w/``, ``Ratio``, ``Ratio (HCC-SF)`` or ``SDP``.
+        column: A :data:`COLUMN_SPECS` name, a :data:`RATIO_SPECS` name, or ``SDP``.
         ours: Our value (None: not available, e.g. a failed run).
         ci: Our 95 % confidence interval ``[lo, hi]`` or None (deterministic or not computed).
         ci_method: How ``ci`` was computed (``"exact"`` for deterministic values).
-        paper: The paper's value (None: the paper gives none, our extra).
+        paper: The paper's value (None: the paper gives none).
         ratio: ``ours / paper``.
-        metric: Source key in :func:`hccbench.metrics.compute_metrics` or the SDP info.
+        metric: Source key in :func:`hccbench.metrics.compute_metrics` or the solve report.
         note: Free text (e.g. "not comparable").
     """
 
@@ -188,45 +418,17 @@ class Cell:
         }
 
 
-def _ord(i: int) -> str:
-    return {1: "1st", 2: "2nd", 3: "3rd"}.get(i, f"{i}th")
+def sdp_task_info(info: Mapping[str, Any] | None) -> list[dict[str, Any]]:
+    """Per-task SDP diagnostics of an HCC cell, priority order, from its typed solve report.
 
-
-def _metric_key(scenario: Scenario, task: int, quantity: str, axis: int | None) -> str:
-    """``compute_metrics`` key of a Table I quantity (task 1-based)."""
-    from hccbench.metrics import axis_names
-
-    t = scenario.stack.tasks[task - 1]
-    if quantity == "l2_goal":
-        return f"{t.name}.l2_goal"
-    ax = axis_names(t.map)[axis or 0]
-    return f"{t.name}.{quantity}_{ax}"
-
-
-def _row_label(task: int, quantity: str, axis: int | None) -> str:
-    names = {"mean": "mean", "l2_goal": "L2 error", "var": "variance"}
-    ax = "" if axis is None else " " + PAPER_AXES[task][axis]
-    return f"{_ord(task)} task {names[quantity]}{ax}"
-
-
-def _value(metrics: Mapping[str, Any], key: str) -> tuple[float | None, list[float | None] | None, str]:
-    v = metrics.get(key)
-    ci = metrics.get(key + ".ci")
-    method = metrics.get(key + ".ci_method") or ""
-    return (None if v is None else float(v)), ci, str(method)
-
-
-def sdp_task_info(run: ControllerRun | None) -> list[dict[str, Any]]:
-    """Per-task SDP diagnostics of an HCC run, priority order, from its typed solve report.
-
-    Reads ``run.info`` as a :class:`hccbench.hcc.report.SolveReport` (one schema for every HCC formulation).
+    Reads the cell's ``info`` as a :class:`hccbench.hcc.report.SolveReport` (one schema for every HCC formulation).
 
     Returns:
         Dicts with ``name``, ``status``, ``objective``, ``setup_time`` (back-end setup, s), ``solve_time``
         (back-end solve, s), ``wall_time`` (the task's whole solve incl. assembly, s), ``build_time``
         (assembly, s), ``iterations``, ``cg_rounds``, ``n_vars``, ``n_rows``, ``largest_psd``, ``n_psd``.
     """
-    rep = SolveReport.from_json(run.info) if run is not None and isinstance(run.info, dict) else None
+    rep = SolveReport.from_json(dict(info)) if isinstance(info, Mapping) and info else None
     if rep is None:
         return []
     out = []
@@ -262,50 +464,41 @@ def sdp_task_info(run: ControllerRun | None) -> list[dict[str, Any]]:
     return out
 
 
-def table_cells(
-    scenario: Scenario,
-    runs: Mapping[str, ControllerRun],
-    metrics: Mapping[str, Mapping[str, Any]],
-) -> list[Cell]:
-    """Every cell of Table I (and the extra HCC-SF column) with ours, CI, paper and ours/paper."""
-    by_col = _by_column(runs)
-    mcol = {c: metrics.get(r.label, {}) for c, r in by_col.items()}
+def table_cells(stack: TaskStack, columns: Mapping[str, Column]) -> list[Cell]:
+    """Every cell of Table I (our columns of :data:`COLUMN_SPECS` that have a cell) with ours, CI, paper, ratio."""
     cells: list[Cell] = []
     for (task, q, axis), paper_vals in PAPER_TABLE_I["results"].items():
-        key = _metric_key(scenario, task, q, axis)
+        key = _metric_key(stack, task, q, axis)
         row = _row_label(task, q, axis)
-        cols = [c for c in (*MAIN_COLUMNS, "HCC-SF w/") if c in paper_vals or c == "HCC-SF w/"]
-        for col in cols:
-            if col == "HCC-SF w/":
-                if col not in by_col or "HCC w/" not in paper_vals:
-                    continue
-                paper, note = paper_vals["HCC w/"], "extra column; paper value is its HCC w/"
-            else:
-                paper, note = paper_vals[col], ""
-            ours, ci, method = _value(mcol.get(col, {}), key)
-            if col == "OSC w/o" and ours is not None:
+        suffix = "" if axis is None else "_" + PAPER_AXES[task][axis]
+        for spec in COLUMN_SPECS:
+            if spec.name not in columns or spec.paper not in paper_vals:
+                continue
+            col = columns[spec.name]
+            ours, ci, method = _value(col.metrics, key)
+            if spec.controller == NOISE_FREE_LABEL and ours is not None:
                 ci, method = None, "exact (one noise-free run)"
+            paper = paper_vals[spec.paper]
             cells.append(
                 Cell(
-                    f"task{task}.{q}{'' if axis is None else '_' + PAPER_AXES[task][axis]}|{col}",
+                    f"task{task}.{q}{suffix}|{spec.name}",
                     row,
-                    col,
+                    spec.name,
                     ours,
                     ci,
-                    method or "–",
+                    method or MISSING,
                     paper,
                     ratio(ours, paper),
                     key,
-                    note,
+                    spec.note,
                 )
             )
         if "Ratio" in paper_vals:
             rkey = key.replace(".var_", ".var_ratio_")
-            for rc, src in (("Ratio", "HCC w/"), ("Ratio (HCC-SF)", "HCC-SF w/")):
-                if src not in by_col:
+            for rc, src, note in RATIO_SPECS:
+                if src not in columns:
                     continue
-                ours, ci, method = _value(mcol.get(src, {}), rkey)
-                note = "" if rc == "Ratio" else "extra; paper value is its HCC/OSC ratio"
+                ours, ci, method = _value(columns[src].metrics, rkey)
                 cells.append(
                     Cell(
                         f"task{task}.ratio_{PAPER_AXES[task][axis or 0]}|{rc}",
@@ -313,71 +506,36 @@ def table_cells(
                         rc,
                         ours,
                         ci,
-                        method or "–",
+                        method or MISSING,
                         paper_vals["Ratio"],
                         ratio(ours, paper_vals["Ratio"]),
                         rkey,
                         note,
                     )
                 )
-    # SDP rows (HCC w/ = the paper's formulation)
-    hinfo = sdp_task_info(by_col.get("HCC w/"))
+    hcc = columns.get("HCC w/")
+    hinfo = sdp_task_info(hcc.info if hcc else None)
     for i in (1, 2):
         p = PAPER_TABLE_I["sdp"][i]
         d = hinfo[i - 1] if len(hinfo) >= i else {}
-        name = d.get("name", scenario.stack.tasks[i - 1].name if len(scenario.stack.tasks) >= i else "?")
-        wall = d.get("wall_time")
-        cost = d.get("objective")
-        it = d.get("iterations")
+        name = d.get("name", stack.tasks[i - 1].name if len(stack.tasks) >= i else "?")
         for q, ours, paper, metric, note in (
-            (
-                "time (s)",
-                wall,
-                p["time_s"],
-                f"info.tasks.{name}.wall_time",
-                "ours: assembly + every constraint-generation solve (back-end setup + solve)",
-            ),
-            (
-                "optimal cost",
-                cost,
-                p["cost"],
-                f"info.tasks.{name}.objective",
-                "not comparable: we penalise deviations from the reference, the paper the absolute state (E9)",
-            ),
-            (
-                "iterations",
-                it,
-                p["iterations"],
-                f"info.tasks.{name}.iterations",
-                "ours: interior-point iterations summed over constraint-generation rounds; "
-                "the paper does not define its count",
-            ),
-        ):
-            v = None if ours is None or not math.isfinite(float(ours)) else float(ours)
+            ("time (s)", d.get("wall_time"), p["time_s"], f"info.levels.{name}.wall_time",
+             "ours: assembly + every constraint-generation solve (back-end setup + solve)"),
+            ("optimal cost", d.get("objective"), p["cost"], f"info.levels.{name}.objective",
+             "not comparable: we penalise deviations from the reference, the paper the absolute state (E9)"),
+            ("iterations", d.get("iterations"), p["iterations"], f"info.levels.{name}.iterations",
+             "ours: interior-point iterations summed over constraint-generation rounds; the paper does not define "
+             "its count"),
+        ):  # fmt: skip
+            v: float | None = None if ours is None or not math.isfinite(float(ours)) else float(ours)
+            if v is not None and q == "iterations":
+                v = int(round(v))  # a count
             cells.append(
-                Cell(
-                    f"sdp{i}.{q.split()[0]}|SDP",
-                    f"SDP {_ord(i)} task {q}",
-                    "SDP",
-                    v,
-                    None,
-                    "exact (one solve)",
-                    float(paper),
-                    ratio(v, paper),
-                    metric,
-                    note,
-                )
-            )
+                Cell(f"sdp{i}.{q.split()[0]}|SDP", f"SDP {_ord(i)} task {q}", "SDP", v, None, "exact (one solve)",
+                     paper, ratio(v, paper), metric, note)
+            )  # fmt: skip
     return cells
-
-
-def _by_column(runs: Mapping[str, ControllerRun]) -> dict[str, ControllerRun]:
-    out: dict[str, ControllerRun] = {}
-    for run in runs.values():
-        col = column_of(run)
-        if col is not None and col not in out and run.status == "ok" and run.rollouts is not None:
-            out[col] = run
-    return out
 
 
 # ============================================================================================ beyond Table I
@@ -398,7 +556,7 @@ def constrained_chance(m: Mapping[str, Any], task: str, used: int, level: float 
     return {"min": float(inner[k]), "stage": k + 1, "ci": None if ci is None else [float(ci[0]), float(ci[1])]}
 
 
-def linear_vs_mc(scenario: Scenario, run: ControllerRun) -> list[dict[str, Any]]:
+def linear_vs_mc(stack: TaskStack, col: Column) -> list[dict[str, Any]]:
     """Per task: linear-model predicted ``Σ_N`` vs ``Σ^d`` vs nonlinear Monte-Carlo ``Σ̂_N`` (positions).
 
     Ratios are ``λ_max(A, B)`` = the smallest ``c`` with ``A ⪯ c B`` (1 = the bound is met with equality):
@@ -407,13 +565,13 @@ def linear_vs_mc(scenario: Scenario, run: ControllerRun) -> list[dict[str, Any]]
     from hccbench.metrics import largest_generalized_eig, unbiased_covariance
 
     out = []
-    for i, t in enumerate(scenario.stack.tasks):
-        pos = terminal_positions(scenario, run, i)
-        mc = unbiased_covariance(pos) if pos.shape[0] >= 2 else None
-        pred = run.predictions.get(t.name)
+    pred_cov = col.stages.get("pred_cov", {})
+    for t in stack.tasks:
+        pos = col.terminal.get(t.name)
+        mc = unbiased_covariance(pos) if pos is not None and pos.shape[0] >= 2 else None
         pc = None
-        if pred is not None:
-            pc = np.asarray(pred.cov, dtype=float)[-1, : t.dim, : t.dim]
+        if t.name in pred_cov:
+            pc = np.asarray(pred_cov[t.name], dtype=float)[-1, : t.dim, : t.dim]
             pc = 0.5 * (pc + pc.T)
         e: dict[str, Any] = {
             "task": t.name,
@@ -431,24 +589,30 @@ def linear_vs_mc(scenario: Scenario, run: ControllerRun) -> list[dict[str, Any]]
     return out
 
 
-def absolute_state_cost(scenario: Scenario, run: ControllerRun, task: int) -> dict[str, float | None]:
+def absolute_state_cost(stack: TaskStack, col: Column, task: int) -> dict[str, float | None]:
     """The state part of the paper's cost on the ABSOLUTE task state, ``E Σ_{τ=0}^{N} x_τᵀ R_x x_τ`` (E9).
 
-    ``x_τ = [ϑ_τ; J q̇_τ]`` of task ``task`` (0-based). Two estimates: the linear-model prediction
-    ``Σ_τ (μ_τᵀ R_x μ_τ + tr(R_x Σ_τ))`` (if the run has predictions) and the nonlinear Monte-Carlo average.
-    Our SDP costs penalise deviations from the reference instead; this shows the size of the paper's kind
-    of cost for our trajectories (torque terms omitted: the paper's ``R_u`` is ill-sized, E7).
+    ``x_τ = [ϑ_τ; J q̇_τ]`` of task ``task`` (0-based). Two estimates from the per-stage summaries: the
+    linear-model prediction ``Σ_τ (μ_τᵀ R_x μ_τ + tr(R_x Σ_τ))`` and the Monte-Carlo average, the same formula
+    with the sample mean and the population covariance ``(S'−1)/S' · Σ̂_τ`` (equal to the mean over the runs of
+    ``Σ_τ x_τᵀ R_x x_τ``). Our SDP costs penalise deviations from the reference instead; this shows the size of the
+    paper's kind of cost for our trajectories (torque terms omitted: the paper's ``R_u`` is ill-sized, E7).
     """
-    t = scenario.stack.tasks[task]
+    t = stack.tasks[task]
     R = np.asarray(t.Rx, dtype=float)
-    keep = ~np.asarray(run.rollouts.diverged, dtype=bool)
-    xs = np.asarray(run.task_states[task], dtype=float)[keep]
-    mc = float(np.einsum("sti,ij,stj->s", xs, R, xs).mean()) if xs.shape[0] else None
-    pred = run.predictions.get(t.name)
+
+    def cost(m: np.ndarray, C: np.ndarray) -> float:
+        return float(np.einsum("ti,ij,tj->", m, R, m) + np.einsum("ij,tji->", R, C))
+
+    mc = None
+    m, C = col.stages.get("stage_mean", {}).get(t.name), col.stages.get("stage_cov", {}).get(t.name)
+    used = int(col.metrics.get("used") or 0)
+    if m is not None and C is not None and used >= 1:
+        mc = cost(m, C * ((used - 1) / used))
     lin = None
-    if pred is not None:
-        m, C = np.asarray(pred.mean, dtype=float), np.asarray(pred.cov, dtype=float)
-        lin = float(np.einsum("ti,ij,tj->", m, R, m) + np.einsum("ij,tji->", R, C))
+    pm, pC = col.stages.get("pred_mean", {}).get(t.name), col.stages.get("pred_cov", {}).get(t.name)
+    if pm is not None and pC is not None:
+        lin = cost(pm, pC)
     return {"linear": lin, "monte_carlo": mc}
 
 
@@ -458,7 +622,7 @@ def per_step_reading(stack: TaskStack, solver: str | None = "clarabel", attempt:
     Computes, for both readings, the last-step noise floor ``J_i(q^d_N) W J_i(q^d_N)ᵀ · s`` (``s = Δt`` or 1)
     of every task's terminal covariance against ``Σ^d`` (:func:`hccbench.scenario.noise_floors`), the scenario
     check's verdict (:func:`hccbench.scenario.check_noise_floors`) and, if ``attempt``, the status of the
-    ``hcc`` solve on the per-step stack (``hccbench.evaluate.prepare``).
+    ``hcc`` solve on the per-step stack (``hccbench.evaluate.prepare``). A property of the task file, not of a run.
     """
     from hccbench.scenario import build_scenario, check_noise_floors, noise_floors
 
@@ -498,13 +662,15 @@ def per_step_reading(stack: TaskStack, solver: str | None = "clarabel", attempt:
 
 
 # ============================================================================================ figures
-def _stage_stats(xs: np.ndarray, keep: np.ndarray, dim: int) -> tuple[np.ndarray, np.ndarray]:
-    x = np.asarray(xs, dtype=float)[keep][:, :, :dim]
-    sd = x.std(axis=0, ddof=1) if x.shape[0] >= 2 else np.zeros(x.shape[1:])
-    return x.mean(axis=0), sd
+def _stage_mean_sd(col: Column, task: str, dim: int) -> tuple[np.ndarray, np.ndarray]:
+    """Per-stage Monte-Carlo mean and standard deviation (ddof = 1) of a task's positions, (N+1, dim) each."""
+    m = np.asarray(col.stages["stage_mean"][task], dtype=float)[:, :dim]
+    C = np.asarray(col.stages["stage_cov"][task], dtype=float)
+    sd = np.sqrt(np.maximum(np.diagonal(C, axis1=1, axis2=2)[:, :dim], 0.0))
+    return m, sd
 
 
-def figure_tasks(path: Path, scenario: Scenario, by_col: Mapping[str, ControllerRun]) -> Path:
+def figure_tasks(path: Path, scenario: Scenario, columns: Mapping[str, Column]) -> Path:
     """Fig. 1: EE x, EE y (height) and cart x against time, mean and ±2σ tube per controller, splines dotted."""
     import matplotlib
 
@@ -521,22 +687,21 @@ def figure_tasks(path: Path, scenario: Scenario, by_col: Mapping[str, Controller
     for ax, (ti, a, title) in zip(axes, panels, strict=True):
         ref = scenario.refs[ti]
         ax.plot(tf, [ref(s)[0][a] for s in tf], ":", color="0.35", lw=1.6, label="spline reference")
-        for col in COLUMNS:
-            run = by_col.get(col)
-            if run is None:
+        for name in FIGURE_COLUMNS:
+            col = columns.get(name)
+            if col is None or "stage_mean" not in col.stages:
                 continue
-            keep = ~np.asarray(run.rollouts.diverged, dtype=bool)
-            mu, sd = _stage_stats(run.task_states[ti], keep, st.tasks[ti].dim)
-            c = _COLORS[col]
-            ax.plot(t, mu[:, a], "-", color=c, lw=1.8 if col != "OSC w/o" else 1.2, label=f"{col} mean")
-            if col == "HCC-SF w/":  # the extra column: tube edges only, so that HCC w/'s tube stays readable
+            mu, sd = _stage_mean_sd(col, st.tasks[ti].name, st.tasks[ti].dim)
+            c = col.spec.color
+            ax.plot(t, mu[:, a], "-", color=c, lw=1.8 if name != "OSC w/o" else 1.2, label=f"{name} mean")
+            if name == "HCC-SF w/":  # the extra column: tube edges only, so that HCC w/'s tube stays readable
                 for sgn in (-2, 2):
                     ax.plot(
-                        t, mu[:, a] + sgn * sd[:, a], "--", color=c, lw=0.9, label=f"{col} ±2σ" if sgn < 0 else None
+                        t, mu[:, a] + sgn * sd[:, a], "--", color=c, lw=0.9, label=f"{name} ±2σ" if sgn < 0 else None
                     )
-            elif col != "OSC w/o":
+            elif name != "OSC w/o":
                 ax.fill_between(
-                    t, mu[:, a] - 2 * sd[:, a], mu[:, a] + 2 * sd[:, a], color=c, alpha=0.18, lw=0, label=f"{col} ±2σ"
+                    t, mu[:, a] - 2 * sd[:, a], mu[:, a] + 2 * sd[:, a], color=c, alpha=0.18, lw=0, label=f"{name} ±2σ"
                 )
         ax.plot([N * dt], [st.tasks[ti].goal[a]], "*", color="0.2", ms=11, label="goal")
         ax.plot([N * dt], [targets[ti][a]], "x", color="tab:blue", ms=9, mew=2, label="HCC target μ^d_N")
@@ -562,7 +727,7 @@ def _ellipse_xy(center: np.ndarray, cov: np.ndarray, level: float) -> np.ndarray
     return (center[:, None] + r * V @ (np.sqrt(np.maximum(ev, 0))[:, None] * circ)).T
 
 
-def figure_terminal(path: Path, scenario: Scenario, by_col: Mapping[str, ControllerRun]) -> Path:
+def figure_terminal(path: Path, scenario: Scenario, columns: Mapping[str, Column]) -> Path:
     """Fig. 2: EE terminal scatter (OSC w/, HCC w/) with the Σ^d ellipse; cart-x histograms for both."""
     import matplotlib
 
@@ -570,18 +735,19 @@ def figure_terminal(path: Path, scenario: Scenario, by_col: Mapping[str, Control
     import matplotlib.pyplot as plt
 
     st = scenario.stack
+    t1, t2 = st.tasks[0].name, st.tasks[1].name if len(st.tasks) > 1 else None
     targets = scenario.terminal_targets()
     fig, axes = plt.subplots(1, 3, figsize=(15, 5.4), gridspec_kw={"width_ratios": [1.25, 1, 1]})
     ax = axes[0]
     shown: list[np.ndarray] = []
-    for col in ("OSC w/", "HCC w/"):
-        run = by_col.get(col)
-        if run is None:
+    for name in ("OSC w/", "HCC w/"):
+        col = columns.get(name)
+        if col is None or t1 not in col.terminal:
             continue
-        p = terminal_positions(scenario, run, 0)
+        p = col.terminal[t1]
         shown.append(p)
-        ax.scatter(p[:, 0], p[:, 1], s=6, alpha=0.45, color=_COLORS[col], label=f"{col} ({p.shape[0]} runs)")
-        if col == "HCC w/" and p.shape[0] >= 3:
+        ax.scatter(p[:, 0], p[:, 1], s=6, alpha=0.45, color=col.spec.color, label=f"{name} ({p.shape[0]} runs)")
+        if name == "HCC w/" and p.shape[0] >= 3:
             e = _ellipse_xy(p.mean(axis=0), np.cov(p.T), ELLIPSE_LEVEL)
             ax.plot(
                 e[:, 0], e[:, 1], "--", color="navy", lw=1.2, label=f"HCC w/ Monte-Carlo {ELLIPSE_LEVEL:.0%} ellipse"
@@ -614,17 +780,17 @@ def figure_terminal(path: Path, scenario: Scenario, by_col: Mapping[str, Control
     ax.set_title(title)
     ax.grid(alpha=0.3)
     ax.legend(fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.13), ncol=2, frameon=False)
-    s2 = math.sqrt(float(np.asarray(st.tasks[1].sigma_d).reshape(-1)[0])) if len(st.tasks) > 1 else None
-    for ax, col, title in ((axes[1], "OSC w/", "(b) cart x, OSC w/"), (axes[2], "HCC w/", "(c) cart x, HCC w/")):
-        run = by_col.get(col)
+    s2 = math.sqrt(float(np.asarray(st.tasks[1].sigma_d).reshape(-1)[0])) if t2 else None
+    for ax, name, title in ((axes[1], "OSC w/", "(b) cart x, OSC w/"), (axes[2], "HCC w/", "(c) cart x, HCC w/")):
+        col = columns.get(name)
         ax.set_title(title)
         ax.set_xlabel("cart x [m]")
         ax.grid(alpha=0.3)
-        if run is None or len(st.tasks) < 2:
+        if col is None or t2 is None or t2 not in col.terminal:
             ax.text(0.5, 0.5, "no run", transform=ax.transAxes, ha="center")
             continue
-        p = terminal_positions(scenario, run, 1)[:, 0]
-        ax.hist(p, bins=30, color=_COLORS[col], alpha=0.7, label=f"{col} ({p.size} runs)")
+        p = col.terminal[t2][:, 0]
+        ax.hist(p, bins=30, color=col.spec.color, alpha=0.7, label=f"{name} ({p.size} runs)")
         ax.axvline(float(targets[1][0]), color="k", lw=1.5, label="HCC target μ^d_N")
         ax.axvline(float(st.tasks[1].goal[0]), color="0.3", ls=":", lw=1.5, label="goal")
         if s2 is not None:
@@ -643,972 +809,590 @@ def figure_terminal(path: Path, scenario: Scenario, by_col: Mapping[str, Control
     return path
 
 
-# ============================================================================================ the report
-def _md_table(header: Sequence[str], rows: Sequence[Sequence[Any]]) -> list[str]:
-    def cell(x: Any) -> str:
-        return str(x).replace("|", "\\|").replace("\n", " ")
-
-    out = ["| " + " | ".join(cell(h) for h in header) + " |", "|" + "|".join("---" for _ in header) + "|"]
-    out += ["| " + " | ".join(cell(x) for x in r) + " |" for r in rows]
-    return out
-
-
+# ============================================================================================ blocks
 def cell_row(c: Cell) -> list[str]:
     """The Markdown row of one cell in the side-by-side table (the format the tests parse)."""
-    return [c.row, c.column, fmt_num(c.ours), fmt_ci(c.ci), c.ci_method, fmt_num(c.paper), fmt_num(c.ratio, 3), c.note]
+    ci = MISSING if not c.ci or c.ci[0] is None or c.ci[1] is None else f"[{num(c.ci[0])}, {num(c.ci[1])}]"
+    return [c.row, c.column, num(c.ours), ci, c.ci_method, given(c.paper), num(c.ratio), c.note]
 
 
-def _compact_table(cells: list[Cell], has_sf: bool) -> list[str]:
-    cols = [*MAIN_COLUMNS, *(["HCC-SF w/"] if has_sf else []), "Ratio", *(["Ratio (HCC-SF)"] if has_sf else [])]
+def compact_table(cells: Sequence[Cell]) -> Block:
+    """Table I in the paper's layout: one row per quantity, ``ours (paper)`` for the paper's own columns."""
+    present = {c.column for c in cells}
+    cols = [s.name for s in COLUMN_SPECS if s.name in present] + [r for r, _, _ in RATIO_SPECS if r in present]
     rows: dict[str, dict[str, Cell]] = {}
-    order: list[str] = []
     for c in cells:
-        if c.column == "SDP":
-            continue
-        row = c.row.replace(" ratio (%)", "")
-        if row not in rows:
-            rows[row] = {}
-            order.append(row)
-        rows[row][c.column] = c
+        if c.column != "SDP":
+            rows.setdefault(c.row.replace(" ratio (%)", ""), {})[c.column] = c
     body = []
-    for r in order:
+    for r, by in rows.items():
         line = [r]
         for col in cols:
-            c = rows[r].get(col)
+            c = by.get(col)
             if c is None:
                 line.append("")
-            elif c.column.startswith("HCC-SF") or c.column == "Ratio (HCC-SF)":
-                line.append(fmt_num(c.ours))
+            elif col in MAIN_COLUMNS or col == "Ratio":
+                line.append(f"{num(c.ours)} ({given(c.paper)})")
             else:
-                line.append(f"{fmt_num(c.ours)} ({fmt_num(c.paper)})")
+                line.append(num(c.ours))
         body.append(line)
-    return _md_table(["Table I: ours (paper)", *cols], body)
+    return Block("table", ["Table I: ours (paper)", *cols], body)
 
 
-def _mat(m: Any) -> str:
-    if m is None:
-        return "–"
-    a = np.atleast_2d(np.asarray(m, dtype=float))
-    return "[" + "; ".join(", ".join(fmt_num(x, 3) for x in row) for row in a) + "]"
+def _ci(ci: Any) -> str:
+    return MISSING if not ci or ci[0] is None or ci[1] is None else f"[{num(ci[0])}, {num(ci[1])}]"
 
 
-def write_paper_report(
-    out_dir: str | Path,
-    scenario: Scenario,
-    runs: Mapping[str, ControllerRun] | Sequence[ControllerRun],
-    metrics: Mapping[str, Mapping[str, Any]] | None = None,
-    meta: Mapping[str, Any] | None = None,
-) -> Path:
-    """Write ``out_dir/README.md``, ``table1.json``, ``fig1_tasks.png`` and ``fig2_terminal.png``.
-
-    Args:
-        out_dir: Output directory (created).
-        scenario: The comparison's scenario (``dipc_paper`` or an override of it).
-        runs: The runs by label (or a sequence): ``osc w/o`` (noise-free), ``osc``, ``hcc[...]``, optionally
-            ``hcc-sf[...]``; failed runs are listed, not tabulated.
-        metrics: :func:`hccbench.metrics.compute_metrics` output by label (None: computed here with
-            ``reference="osc"``).
-        meta: Provenance and extras: ``command``, ``samples``, ``seed``, ``solver``, ``git`` (commit label),
-            ``git_state`` (:class:`hccbench.provenance.GitState` fields; a dirty one adds a banner), ``wall_time``,
-            ``provenance`` (:func:`hccbench.provenance.provenance`), ``per_step`` (:func:`per_step_reading`),
-            ``notes`` (list of str). Machine paths in the written files are made portable
-            (:func:`hccbench.provenance.portable_text`).
-
-    Returns:
-        The path of ``README.md``.
-    """
-    from hccbench.metrics import compute_metrics
-
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    runs_d: dict[str, ControllerRun] = dict(runs) if isinstance(runs, Mapping) else {r.label: r for r in runs}
-    meta = dict(meta or {})
-    if metrics is None:
-        ok = {k: r for k, r in runs_d.items() if r.status == "ok" and r.rollouts is not None}
-        metrics = compute_metrics(scenario, ok, reference="osc" if "osc" in ok else None)
-    by_col = _by_column(runs_d)
-    cells = table_cells(scenario, runs_d, metrics)
-    st = scenario.stack
-    tnames = [t.name for t in st.tasks]
-    mcol = {c: metrics.get(r.label, {}) for c, r in by_col.items()}
-    hcc = by_col.get("HCC w/")
-    samples = meta.get("samples") or (mcol.get("OSC w/", {}).get("samples"))
-    seed = meta.get("seed")
-
-    fig1 = figure_tasks(out / "fig1_tasks.png", scenario, by_col)
-    fig2 = figure_terminal(out / "fig2_terminal.png", scenario, by_col)
-
-    L: list[str] = []
-    title_n = f"N = {st.horizon}"
-    L.append(f"# Paper reproduction: Table I, Fig. 1 and Fig. 2 ({st.name}, {title_n})")
-    L.append("")
-    L.append(
-        "Generated by `hccbench.paper` — do not edit by hand; every number below is computed from the runs "
-        "except the paper's published values (`PAPER_TABLE_I` in `hccbench/paper.py`, from "
-        f"{PAPER_SOURCE})."
-    )
-    L.append("")
-    failed = [r for r in runs_d.values() if r.status != "ok"]
-    chance_kind = st.hcc.get("chance", "lmax")
-    labelled = []
-    if st.horizon != 30:
-        labelled.append(f"horizon N = {st.horizon} instead of the paper's 30")
-    if chance_kind == "off":
-        labelled.append("chance constraints OFF")
-    if hcc is None:
-        labelled.append("the `hcc` run FAILED (see Failures) — HCC columns are empty")
-    if labelled:
-        L.append("> **Not the full paper configuration:** " + "; ".join(labelled) + ".")
-        L.append("")
-    prov = [
-        ("command", f"`{meta.get('command', '')}`"),
-        ("Monte-Carlo runs per controller", fmt_num(samples)),
-        ("noise-bank seed", fmt_num(seed)),
-        ("common random numbers", "yes: one noise bank (initial states and process noise) for every controller"),
-        (
-            "scenario",
-            f"`{st.name}`: N = {st.horizon}, Δt = {st.dt} s, {st.substeps} substeps, noise mode "
-            f"`{st.noise_mode}`, chance `{chance_kind}` on `{st.hcc.get('chance_state', 'full')}` "
-            f"state, hierarchy `{st.hcc.get('hierarchy')}`, execution `{st.hcc.get('execution')}`",
-        ),
-        ("SDP back-end", f"`{meta.get('solver', '')}`"),
-        ("git commit", f"`{meta.get('git') or provenance.git_state().label}`"),
-        ("wall time of the whole run", fmt_num(meta.get("wall_time")) + " s"),
-        (
-            "1-min load average (start / end)",
-            " / ".join(
-                fmt_num(x[0], 3) if x else "–" for x in ((meta.get("loadavg") or {}).get(k) for k in ("start", "end"))
-            ),
-        ),
-        (
-            "confidence intervals",
-            "95 %; methods per cell (t: Student-t of the mean; chi-square: of the variance; "
-            "bootstrap-percentile(-paired): 1000 resamples over runs, paired = same indices "
-            "for HCC and OSC; clopper-pearson: of a fraction)",
-        ),
-    ]
-    mach = (meta.get("provenance") or {}).get("machine") or {}
-    if mach:
-        blas = mach.get("blas") or {}
-        kernel = f", kernel {blas['kernel']}" if blas.get("kernel") else ""
-        prov.append(
-            (
-                "hardware",
-                f"{mach.get('cpu', '?')}, {mach.get('logical_cores', '?')} logical cores, "
-                f"{mach.get('memory_gib', '?')} GiB; BLAS "
-                f"{blas.get('configuration') or blas.get('name', '?')}{kernel}",
-            )
-        )
-    vers = (meta.get("provenance") or {}).get("versions") or {}
-    if vers:
-        prov.append(("versions", ", ".join(f"{k} {v}" for k, v in vers.items())))
-    L += _md_table(["", ""], prov)
-    L.append("")
-    banner = provenance.dirty_banner(provenance.GitState(**meta["git_state"])) if meta.get("git_state") else ""
-    if banner:
-        L += [banner, ""]
-
-    # ---- Table I side by side
-    L.append("## 1. Table I, cell by cell")
-    L.append("")
-    L.append(
-        "Columns: our value, its 95 % confidence interval and method, the paper's value, ours/paper. "
-        "Task 1 = end-effector position (x, y = height), task 2 = cart x. Variances are unbiased "
-        f"terminal variances (m²) over the runs that did not diverge; 'Ratio' = 100·var(HCC w/)/var(OSC w/) %. "
-        f"The paper does not state its sample size; ours is S = {fmt_num(samples)}, seed {fmt_num(seed)}. "
-        "ours/paper of a near-zero quantity (e.g. the y means) is not informative. HCC w/ is the paper's "
-        "formulation (`hcc`: history feedback, noise hierarchy, disturbance reconstruction); HCC-SF w/, when "
-        "present, is an extra column (`hcc-sf`: per-stage covariance formulation with its own state-feedback "
-        "hierarchy, docs/method.md 11), compared with the paper's HCC w/ value."
-    )
-    L.append("")
-    L += _md_table(
-        ["quantity", "column", "ours", "95 % CI", "CI method", "paper", "ours/paper", "note"],
-        [cell_row(c) for c in cells],
-    )
-    L.append("")
-    L.append("Compact view in the paper's layout, ours (paper):")
-    L.append("")
-    L += _compact_table(cells, "HCC-SF w/" in by_col)
-    L.append("")
-
-    # ---- SDP timings
-    L.append("## 2. The SDP solves")
-    L.append("")
-    sdp_rows = []
-    for col in ("HCC w/", "HCC-SF w/"):
-        run = by_col.get(col) or next((r for r in runs_d.values() if column_of(r) == col), None)
-        if run is None:
-            continue
-        info = run.info if isinstance(run.info, dict) else {}
-        backend = info.get("backend") or info.get("solver") or run.solver
-        for d in sdp_task_info(run):
-            sdp_rows.append(
-                [
-                    col,
-                    d["name"],
-                    f"`{backend}`",
-                    d["status"],
-                    fmt_num(d["objective"]),
-                    fmt_num(d["setup_time"]),
-                    fmt_num(d["solve_time"]) + (" †" if d["solve_includes_setup"] else ""),
-                    fmt_num(d["wall_time"]),
-                    fmt_num(d["iterations"]),
-                    fmt_num(d["cg_rounds"]),
-                    fmt_num(d["n_vars"]),
-                    fmt_num(d["n_rows"]),
-                    f"{fmt_num(d['largest_psd'])} / {fmt_num(d['n_psd'])}",
-                    d["solver_message"],
-                ]
-            )
-        sdp_rows.append(
-            [
-                col,
-                "(whole prepare)",
-                f"`{backend}`",
-                run.status,
-                "",
-                "",
-                "",
-                fmt_num(run.prepare_time),
-                "",
-                "",
-                "",
-                "",
-                "",
-                "",
-            ]
-        )
-    if sdp_rows:
-        L += _md_table(
-            [
-                "run",
-                "task",
-                "back-end",
-                "status",
-                "optimal cost J_i",
-                "setup (s)",
-                "solve (s)",
-                "task wall (s)",
-                "IPM iterations",
-                "CG rounds",
-                "#variables",
-                "#rows",
-                "largest PSD / #PSD",
-                "back-end message (last round)",
-            ],
-            sdp_rows,
-        )
-        L.append("")
-        L.append(
-            "'setup' and 'solve' are the back-end's own times summed over the constraint-generation rounds "
-            "(and, for HCC-SF, its accuracy retries); 'task wall' adds the assembly of the conic problem and "
-            "the constraint checks; '(whole prepare)' adds linearisation and lifting. Sizes are those of the "
-            "last round. The paper reports 809.4 s and 188.4 s (MATLAB + CVX + MOSEK, 3.4 GHz Core i7), "
-            "presumably including CVX modelling (not stated); its 'Iterations' column (12, 10) is not "
-            "defined. HCC-SF costs are for its own hierarchy definition (state feedback, docs/method.md 11) and "
-            "not equal to HCC's task-2 cost by design."
-        )
-        if any("†" in r[6] for r in sdp_rows):
-            L.append("")
-            L.append(
-                "† setup + solve exceeds the task's wall time: this back-end's reported solve time includes its "
-                "setup (Clarabel's own `solve_time` always does; the mark is set where the sum visibly "
-                "exceeds the wall time), so the solve phase alone is about solve − setup."
-            )
-    else:
-        L.append("No SDP diagnostics (the HCC run is missing).")
-    L.append("")
-
-    # ---- beyond Table I
-    L.append("## 3. Numbers the paper does not give")
-    L.append("")
+def sdp_blocks(data: PaperData) -> tuple[list[Block], bool]:
+    """The per-task SDP table of the HCC columns and whether a back-end's solve time includes its setup."""
     rows = []
-    for col in COLUMNS:
-        m = mcol.get(col)
-        if m is None:
+    cols = [*data.columns.values(), *data.failed]
+    for name in ("HCC w/", "HCC-SF w/", "HCC w/ (calibrated reference)"):
+        col = next((c for c in cols if c.spec.name == name), None)
+        if col is None:
             continue
+        backend = col.info.get("backend") or col.info.get("solver") or col.cell.get("solver")
+        for d in sdp_task_info(col.info):
+            rows.append(
+                [name, d["name"], f"`{backend}`", d["status"], num(d["objective"]), num(d["setup_time"]),
+                 num(d["solve_time"]) + (" †" if d["solve_includes_setup"] else ""), num(d["wall_time"]),
+                 num(d["iterations"]), num(d["cg_rounds"]), num(d["n_vars"]), num(d["n_rows"]),
+                 f"{num(d['largest_psd'])} / {num(d['n_psd'])}", d["solver_message"]]
+            )  # fmt: skip
+        rows.append([name, "(whole prepare)", f"`{backend}`", col.cell["status"], *[""] * 3,
+                     num(col.cell.get("prepare_time")), *[""] * 6])  # fmt: skip
+    if not rows:
+        return [Block("p", "No SDP diagnostics (the HCC run is missing).")], False
+    header = ["run", "task", "back-end", "status", "optimal cost J_i", "setup (s)", "solve (s)", "task wall (s)",
+              "IPM iterations", "CG rounds", "#variables", "#rows", "largest PSD / #PSD",
+              "back-end message (last round)"]  # fmt: skip
+    return [Block("table", header, rows)], any("†" in r[6] for r in rows)
+
+
+def beyond_blocks(data: PaperData) -> dict[str, list[Block]]:
+    """Section 3: errors to the target and chance, hierarchy violation, linear vs Monte-Carlo, diverged runs."""
+    st = data.scenario.stack
+    tnames = [t.name for t in st.tasks]
+    chance, hv, div = [], [], []
+    for name, col in data.columns.items():
+        m = col.metrics
         for t in tnames:
             cin = constrained_chance(m, t, int(m.get("used") or 0))
-            rows.append(
-                [
-                    col,
-                    t,
-                    fmt_num(m.get(f"{t}.l2_goal")),
-                    fmt_num(m.get(f"{t}.l2_target")),
-                    fmt_ci(m.get(f"{t}.l2_target.ci")),
-                    fmt_num(m.get(f"{t}.e_mean")),
-                    fmt_num(m.get(f"{t}.chance_min")),
-                    fmt_ci(m.get(f"{t}.chance_min.ci")),
-                    fmt_num(m.get(f"{t}.chance_min_stage")),
-                    fmt_num(cin["min"]),
-                    fmt_ci(cin["ci"]),
-                    fmt_num(cin["stage"]),
-                    f"{fmt_num(m.get(f'{t}.chance_eta'))} / {fmt_num(m.get(f'{t}.chance_eps'))}",
-                    fmt_num(m.get(f"{t}.promise")),
-                    fmt_ci(m.get(f"{t}.promise.ci")),
-                ]
-            )
-    L.append("### 3.1 Errors to the HCC target, chance constraints, promise kept")
-    L.append("")
-    L.append(
-        "L2 to the goal is Table I's; L2 to μ^d_N is the error to what HCC is asked to reach (the "
-        "noise-free OSC terminal task position). e_mean = mean normalised terminal error "
-        "√((ϑ−μ^d)ᵀ(Σ^d)⁻¹(ϑ−μ^d)/n_i) (docs/method.md 7). Chance = min over τ = 1..N of the fraction of runs "
-        "with ‖x_{i,τ} − μ̂_{i,τ}‖ ≤ ε_i on the full task state (positions and velocities), to be compared "
-        "with η; the SDP imposes it at τ = 1..N−1 only (the terminal stage has the position bound Σ^d and "
-        "no constraint on the velocities, docs/method.md 8.1), hence the second minimum. "
-        "Promise = λ_max(Σ̂_N, Σ^d): the smallest c with Σ̂_N ⪯ c·Σ^d (≤ 1: the terminal "
-        "bound is kept by the nonlinear Monte-Carlo)."
-    )
-    L.append("")
-    L += _md_table(
-        [
-            "column",
-            "task",
-            "L2 to goal",
-            "L2 to μ^d_N",
-            "95 % CI",
-            "e_mean",
-            "chance min τ ≤ N",
-            "95 % CI",
-            "at stage",
-            "chance min τ ≤ N−1",
-            "95 % CI",
-            "at stage",
-            "η / ε",
-            "promise",
-            "95 % CI",
-        ],
-        rows,
-    )
-    L.append("")
-
-    L.append("### 3.2 Hierarchy violation")
-    L.append("")
-    hv_rows = []
-    for col in COLUMNS:
-        m = mcol.get(col)
-        if m is None:
-            continue
+            chance.append(
+                [name, t, num(m.get(f"{t}.l2_goal")), num(m.get(f"{t}.l2_target")), _ci(m.get(f"{t}.l2_target.ci")),
+                 num(m.get(f"{t}.e_mean")), num(m.get(f"{t}.chance_min")), _ci(m.get(f"{t}.chance_min.ci")),
+                 num(m.get(f"{t}.chance_min_stage")), num(cin["min"]), _ci(cin["ci"]), num(cin["stage"]),
+                 f"{num(m.get(f'{t}.chance_eta'))} / {num(m.get(f'{t}.chance_eps'))}", num(m.get(f"{t}.promise")),
+                 _ci(m.get(f"{t}.promise.ci"))]
+            )  # fmt: skip
         for k in range(len(tnames)):
             for i in range(k + 1, len(tnames)):
                 key = f"{tnames[k]}>{tnames[i]}"
                 l2k, l2i = m.get(f"{tnames[k]}.l2_goal"), m.get(f"{tnames[i]}.l2_goal")
-                paper_claim = None if l2k is None or l2i is None else bool(l2k > l2i)
-                hv_rows.append(
-                    [
-                        col,
-                        key,
-                        fmt_num(m.get(f"hv_frac.{key}")),
-                        fmt_ci(m.get(f"hv_frac.{key}.ci")),
-                        fmt_num(m.get(f"hv_mean.{key}")),
-                        fmt_num(m.get(f"hv_diff.{key}")),
-                        fmt_ci(m.get(f"hv_diff.{key}.ci")),
-                        fmt_num(paper_claim),
-                    ]
-                )
-    L.append(
-        "HV_frac = fraction of runs whose higher-priority normalised error exceeds the lower one's "
-        "(e_1 > e_2); HV_mean = 1[E e_1 > E e_2]; the last column is the paper's own test, "
-        "'L2 error of task 1 > L2 error of task 2' on the mean-to-goal errors (E15)."
-    )
-    L.append("")
-    L += _md_table(
-        ["column", "pair", "HV_frac", "95 % CI", "HV_mean", "E(e_1 − e_2)", "95 % CI", "paper's test: L2_1 > L2_2"],
-        hv_rows,
-    )
-    L.append("")
-
-    L.append("### 3.3 Linear-model promise vs nonlinear Monte-Carlo (terminal position covariance)")
-    L.append("")
-    lin_rows = []
-    for col in ("HCC w/", "HCC-SF w/"):
-        run = by_col.get(col)
-        if run is None:
+                claim = None if l2k is None or l2i is None else bool(l2k > l2i)
+                hv.append(
+                    [name, key, num(m.get(f"hv_frac.{key}")), _ci(m.get(f"hv_frac.{key}.ci")),
+                     num(m.get(f"hv_mean.{key}")), num(m.get(f"hv_diff.{key}")), _ci(m.get(f"hv_diff.{key}.ci")),
+                     num(claim)]
+                )  # fmt: skip
+        div.append(
+            [name, num(m.get("samples")), num(m.get("diverged")), _ci(m.get("diverged_frac.ci")),
+             num(m.get("clip_events")), num(m.get("clip_runs"))]
+        )  # fmt: skip
+    lin = []
+    for name in ("HCC w/", "HCC-SF w/", "HCC w/ (calibrated reference)"):
+        col = data.columns.get(name)
+        if col is None:
             continue
-        for e in linear_vs_mc(scenario, run):
-            lin_rows.append(
+        stack = data.scenarios[col.spec.task].stack
+        for e in linear_vs_mc(stack, col):
+            lin.append(
+                [name, e["task"], _mat(e["sigma_d"]), _mat(e["pred_cov"]), _mat(e["mc_cov"]),
+                 num(e["pred_over_sigma_d"]), num(e["mc_over_sigma_d"]), num(e["mc_over_pred"])]
+            )  # fmt: skip
+    return {
+        "chance_table": [
+            Block(
+                "table",
                 [
-                    col,
-                    e["task"],
-                    _mat(e["sigma_d"]),
-                    _mat(e["pred_cov"]),
-                    _mat(e["mc_cov"]),
-                    fmt_num(e["pred_over_sigma_d"]),
-                    fmt_num(e["mc_over_sigma_d"]),
-                    fmt_num(e["mc_over_pred"]),
-                ]
+                    "column",
+                    "task",
+                    "L2 to goal",
+                    "L2 to μ^d_N",
+                    "95 % CI",
+                    "e_mean",
+                    "chance min τ ≤ N",
+                    "95 % CI",
+                    "at stage",
+                    "chance min τ ≤ N−1",
+                    "95 % CI",
+                    "at stage",
+                    "η / ε",
+                    "promise",
+                    "95 % CI",
+                ],
+                chance,
             )
-    if lin_rows:
-        L.append(
-            "λ_max(A, B) = smallest c with A ⪯ c·B. The SDP guarantees pred ⪯ Σ^d on the linearised model "
-            "(S-2) (own task solved at the margin 0.95·Σ^d when preserving); the Monte-Carlo runs the "
-            "nonlinear plant (docs/method.md 5, 10: validation caveat)."
-        )
-        L.append("")
-        L += _md_table(
-            [
-                "column",
-                "task",
-                "Σ^d",
-                "linear prediction Σ_N",
-                "Monte-Carlo Σ̂_N",
-                "pred/Σ^d",
-                "MC/Σ^d (promise kept ≤ 1)",
-                "MC/pred",
-            ],
-            lin_rows,
-        )
-    else:
-        L.append("No HCC run with linear predictions.")
-    L.append("")
-
-    L.append("### 3.4 Diverged runs and torque clipping")
-    L.append("")
-    drow = []
-    for col in COLUMNS:
-        m = mcol.get(col)
-        if m is None:
-            continue
-        drow.append(
-            [
-                col,
-                fmt_num(m.get("samples")),
-                fmt_num(m.get("diverged")),
-                fmt_ci(m.get("diverged_frac.ci")),
-                fmt_num(m.get("clip_events")),
-                fmt_num(m.get("clip_runs")),
-            ]
-        )
-    L += _md_table(
-        [
-            "column",
-            "runs",
-            "diverged (excluded)",
-            "95 % CI of the fraction",
-            "clipped torque components",
-            "runs with clipping",
-        ],
-        drow,
-    )
-    tl = scenario.torque_limit
-    L.append("")
-    L.append(f"Torque limit: {'none' if tl is None else _mat(tl)} N·m.")
-    L.append("")
-
-    # ---- figures
-    L.append("## 4. Figures")
-    L.append("")
-    L.append(f"![Fig. 1]({fig1.name})")
-    L.append("")
-    L.append(
-        "**Fig. 1** (cf. the paper's Fig. 1): task trajectories against time — (a) end-effector x, (b) "
-        "end-effector y (height), (c) cart x; mean and ±2σ tube (σ = per-stage Monte-Carlo standard "
-        "deviation) per controller; dotted: the cubic-spline references; ★ goal, × HCC target μ^d_N."
-    )
-    L.append("")
-    L.append(f"![Fig. 2]({fig2.name})")
-    L.append("")
-    L.append(
-        f"**Fig. 2** (cf. the paper's Fig. 2): (a) terminal end-effector positions of OSC w/ and HCC w/ "
-        f"with the {ELLIPSE_LEVEL:.0%} ellipse of N(μ^d_N, Σ^d) (solid) and of the HCC Monte-Carlo "
-        "(dashed); (b), (c) histograms of the terminal cart x for OSC w/ and HCC w/, with μ^d_N ± 2√Σ^d."
-    )
-    L.append("")
-
-    # ---- discussion
-    L += _discussion(scenario, by_col, mcol, meta, cells)
-
-    # ---- failures / notes
-    if failed or meta.get("notes"):
-        L.append("## 6. Failures and notes")
-        L.append("")
-        for r in failed:
-            L.append(
-                f"- `{r.label}` ({r.controller}, back-end `{r.solver or '–'}`): status `{r.status}` after "
-                f"{fmt_num(r.prepare_time)} s — {r.message or 'no message'}"
+        ],  # fmt: skip
+        "hv_table": [
+            Block(
+                "table",
+                [
+                    "column",
+                    "pair",
+                    "HV_frac",
+                    "95 % CI",
+                    "HV_mean",
+                    "E(e_1 − e_2)",
+                    "95 % CI",
+                    "paper's test: L2_1 > L2_2",
+                ],
+                hv,
             )
-        for n in meta.get("notes") or []:
-            L.append(f"- {n}")
-        L.append("")
-
-    readme = out / "README.md"
-    # machine paths (a task file's in a loader message, a command's arguments) become portable on the way out
-    readme.write_text(provenance.portable_text("\n".join(L) + "\n"), encoding="utf-8")
-    payload = {
-        "source": PAPER_SOURCE,
-        "samples": samples,
-        "seed": seed,
-        "horizon": st.horizon,
-        "task": st.name,
-        "solver": meta.get("solver"),
-        "cells": [c.as_dict() for c in cells],
-        "linear_vs_mc": {col: linear_vs_mc(scenario, by_col[col]) for col in ("HCC w/", "HCC-SF w/") if col in by_col},
-        "per_step": meta.get("per_step"),
-        "failed": [{"label": r.label, "status": r.status, "message": r.message} for r in failed],
+        ],  # fmt: skip
+        "linear_table": [
+            Block(
+                "table",
+                [
+                    "column",
+                    "task",
+                    "Σ^d",
+                    "linear prediction Σ_N",
+                    "Monte-Carlo Σ̂_N",
+                    "pred/Σ^d",
+                    "MC/Σ^d (promise kept ≤ 1)",
+                    "MC/pred",
+                ],
+                lin,
+            )
+        ]
+        if lin
+        else [Block("p", "No HCC run with linear predictions.")],  # fmt: skip
+        "diverged_table": [
+            Block(
+                "table",
+                [
+                    "column",
+                    "runs",
+                    "diverged (excluded)",
+                    "95 % CI of the fraction",
+                    "clipped torque components",
+                    "runs with clipping",
+                ],
+                div,
+            )
+        ],  # fmt: skip
     }
-    (out / "table1.json").write_text(
-        json.dumps(provenance.portable(_jsonable(payload)), indent=1) + "\n", encoding="utf-8"
+
+
+def calibration_blocks(data: PaperData, cells: Sequence[Cell]) -> tuple[list[Block], dict[str, str]]:
+    """Section 6: documented vs calibrated gains, the noise-free ends, and Table I with the calibrated columns."""
+    cal = data.scenarios.get(CALIBRATED_TASK)
+    fields = {"cal_task": CALIBRATED_TASK, "cal_tol": num(CALIBRATION_TOL, "m"), "cal_max_error": MISSING,
+              "cal_within": "not run"}  # fmt: skip
+    if cal is None:
+        return [
+            Block("p", f"The store has no cell of `{CALIBRATED_TASK}`: the calibrated columns are missing.")
+        ], fields
+    st, cs = data.scenario.stack, cal.stack
+    ends = {}
+    for key, sc in (("documented", data.scenario), ("calibrated", cal)):
+        t = sc.terminal_targets()
+        ends[key] = np.array([t[0][0], t[0][1], t[1][0]], dtype=float)
+    paper = np.asarray(PAPER_OSC_WO, dtype=float)
+    err = float(np.max(np.abs(ends["calibrated"] - paper)))
+    fields.update(cal_max_error=num(err, "m"), cal_within="within" if err <= CALIBRATION_TOL else "NOT within")
+    gains = [
+        ["documented (`dipc_paper`)", given(st.kp), given(st.kd), _given(st.damping), _mat(ends["documented"]),
+         _mat(ends["documented"] - paper)],
+        [f"calibrated (`{CALIBRATED_TASK}`)", given(cs.kp), given(cs.kd), _given(cs.damping), _mat(ends["calibrated"]),
+         _mat(ends["calibrated"] - paper)],
+        ["paper (Table I, OSC w/o)", MISSING, MISSING, MISSING, _given(PAPER_OSC_WO),
+         _mat(np.zeros(3))],
+    ]  # fmt: skip
+    side = []
+    by = {(c.row, c.column): c for c in cells}
+    for row in dict.fromkeys(c.row for c in cells if c.column != "SDP"):
+        pairs = [("OSC w/o", "OSC w/o (calibrated)"), ("OSC w/", "OSC w/ (calibrated)"),
+                 ("HCC w/", "HCC w/ (calibrated reference)"), ("Ratio", "Ratio (calibrated)")]  # fmt: skip
+        line, any_cell = [row.replace(" ratio (%)", " (ratio %)")], False
+        for a, b in pairs:
+            ca, cb = by.get((row, a)), by.get((row, b))
+            if ca is None and cb is None:
+                line += ["", ""]
+                continue
+            any_cell = True
+            paper_v = (ca or cb).paper  # type: ignore[union-attr]
+            line += [f"{num(ca.ours if ca else None)} → {num(cb.ours if cb else None)}", given(paper_v)]
+        if any_cell:
+            side.append(line)
+    header = ["quantity", "OSC w/o: doc → cal", "paper", "OSC w/: doc → cal", "paper", "HCC w/: doc → cal ref",
+              "paper", "Ratio: doc → cal", "paper"]  # fmt: skip
+    return [
+        Block("table", ["OSC gains", "K_p (1/s²)", "K_d (1/s)", "damped-inverse λ",
+                        "noise-free end (EE x, EE y, cart x) m", "minus the paper's"], gains),
+        Block("p", "Table I with the documented gains (first number) and the calibrated ones (second number):"),
+        Block("table", header, side),
+    ], fields  # fmt: skip
+
+
+# ============================================================================================ the report
+def _stack_text(st: TaskStack) -> str:
+    return (
+        f"`{st.name}`: N = {st.horizon}, Δt = {st.dt} s, {st.substeps} substeps, noise mode `{st.noise_mode}`, chance "
+        f"`{st.hcc.get('chance', 'lmax')}` on `{st.hcc.get('chance_state', 'full')}` state, hierarchy "
+        f"`{st.hcc.get('hierarchy')}`, execution `{st.hcc.get('execution')}`"
     )
-    return readme
 
 
-def _jsonable(x: Any) -> Any:
-    if isinstance(x, dict):
-        return {str(k): _jsonable(v) for k, v in x.items()}
-    if isinstance(x, list | tuple):
-        return [_jsonable(v) for v in x]
-    if isinstance(x, np.ndarray):
-        return _jsonable(x.tolist())
-    if isinstance(x, np.generic):
-        return x.item()
-    if isinstance(x, float) and not math.isfinite(x):
-        return None
-    return x
+def _command(argv: Any) -> str:
+    if not isinstance(argv, list | tuple) or not argv:
+        return ""
+    head = Path(str(argv[0])).name
+    return provenance.portable_text(" ".join([head, *map(str, argv[1:])]))
 
 
-def _cell(cells: list[Cell], key: str) -> Cell | None:
-    return next((c for c in cells if c.key == key), None)
+def build_paper_report(
+    data: PaperData, out: Path, *, command: str = "", state: provenance.GitState | None = None, per_step: bool = True
+) -> tuple[list[Block], dict[str, Any]]:
+    """The report's blocks (template ``paper``) and the ``table1.json`` payload; writes the two figures into ``out``.
 
+    Args:
+        data: :func:`load_paper_data` of the store.
+        out: Output directory (figures are written here).
+        command: The render command line, for the provenance table.
+        state: Git state of the rendering checkout (None: read here).
+        per_step: Compute the E12 per-step check (one ``hcc`` attempt on the per-step stack, about a second).
+    """
+    from hccbench.report_sections import provenance_blocks
 
-def _discussion(
-    scenario: Scenario,
-    by_col: Mapping[str, ControllerRun],
-    mcol: Mapping[str, Mapping[str, Any]],
-    meta: Mapping[str, Any],
-    cells: list[Cell],
-) -> list[str]:
-    """Section 5: every difference from the paper, with the numbers behind it."""
-    st = scenario.stack
-    n = scenario.robot.n
-    L = ["## 5. Differences from the paper, and why", ""]
+    sc = data.scenario
+    st = sc.stack
+    state = state if state is not None else provenance.git_state()
+    env = data.run.get("environment") or {}
+    run_git = env.get("git") if isinstance(env.get("git"), Mapping) else {}
+    cells = table_cells(st, data.columns)
+    cols = data.columns
+    mh, mo = (cols[c].metrics if c in cols else {} for c in ("HCC w/", "OSC w/"))
     tn = [t.name for t in st.tasks]
-    targets = scenario.terminal_targets()
-    # (a) noise reading
-    pv = np.diag(st.W) * st.dt
-    L.append(
-        "**(a) Noise reading (erratum E12).** The paper's `W = diag(0.03, 0.03, 0.03)` 'adds to the joint "
-        "positions'. We read it as an intensity per second: `x_{τ+1} = F(x_τ, u_τ) + √Δt [I; 0] w_τ`, so the "
-        f"per-step position variance is W·Δt = {_mat(pv)} (Δt = {st.dt} s)."
-    )
-    ps = meta.get("per_step")
-    if isinstance(ps, dict) and "readings" in ps:
-        rows = []
-        for mode, e in ps["readings"].items():
-            for f in e["floors"]:
-                rows.append(
-                    [
-                        mode,
-                        f["task"],
-                        _mat(f["floor_diag"]),
-                        _mat(f["sigma_d_diag"]),
-                        fmt_num(f["min_eig_sigma_d_minus_floor"]),
-                    ]
-                )
-        L.append(
-            " The noise of the last interval enters x_N after the last control, so no controller can "
-            "push the terminal covariance below `J(q^d_N) W J(q^d_N)ᵀ · s` (s = Δt, or 1 per step):"
+    targets = sc.terminal_targets()
+    fig1 = figure_tasks(out / "fig1_tasks.png", sc, cols)
+    fig2 = figure_terminal(out / "fig2_terminal.png", sc, cols)
+    ps = per_step_reading(st, data.solver or "clarabel") if per_step else None
+
+    labelled = []
+    if st.horizon != 30:
+        labelled.append(f"horizon N = {st.horizon} instead of the paper's 30")
+    if st.hcc.get("chance", "lmax") == "off":
+        labelled.append("chance constraints OFF")
+    if "HCC w/" not in cols:
+        labelled.append("the `hcc` run FAILED (see Failures) — HCC columns are empty")
+    load = (env.get("loadavg") or [None])[0] if isinstance(env.get("loadavg"), list) else None
+    started, finished = data.run.get("started_at"), data.run.get("finished_at")
+    wall = None if started is None or finished is None else float(finished) - float(started)
+    run_table = [
+        ["run command", f"`{_command(data.run.get('argv'))}`"],
+        ["render command", f"`{provenance.portable_text(command)}`" if command else MISSING],
+        ["Monte-Carlo runs per controller", num(data.samples)],
+        ["noise-bank seed", num(data.seed)],
+        ["common random numbers", "yes: one noise bank (initial states and process noise) per stack, shared by its "
+         "controllers"],
+        ["scenario", _stack_text(st)],
+        ["SDP back-end", f"`{data.solver}`"],
+        ["git commit of the run", f"`{run_git.get('label') or 'unknown'}`"],
+        ["git commit of the rendering", f"`{state.label}`"],
+        ["wall time of the run", num(wall, "s")],
+        ["1-min load average at the start", num(load)],
+        ["confidence intervals", "95 %; methods per cell (t: Student-t of the mean; chi-square: of the variance; "
+         "bootstrap-percentile(-paired): 1000 resamples over runs, paired = same indices for HCC and OSC; "
+         "clopper-pearson: of a fraction)"],
+    ]  # fmt: skip
+    banners = []
+    if state.dirty:
+        banners.append(Block("note", provenance.dirty_banner(state).removeprefix("> ")))
+    if run_git.get("dirty"):
+        banners.append(
+            Block("note", f"**The cells were computed from a modified work tree** (`{run_git.get('label')}`).")
         )
-        L.append("")
-        L += _md_table(["reading", "task", "noise floor (diag)", "Σ^d (diag)", "λ_min(Σ^d − floor)"], rows)
-        L.append("")
-        pe = ps["readings"].get("per-step", {})
-        L.append(f'With `noise.mode = "per-step"` the task loader says: {pe.get("loader", "–")}')
-        if "hcc_status" in pe:
-            L.append(
-                f" and the `hcc` solve on that stack returns status `{pe['hcc_status']}` after "
-                f"{fmt_num(pe.get('hcc_seconds'))} s ({pe.get('hcc_message') or 'no message'})."
-            )
-        L.append(
-            " Under the per-step reading the paper's own Σ^d is infeasible for every controller, and its "
-            "HCC cart variance 0.019 < 0.03 would be impossible; the intensity reading is the only one "
-            "consistent with Table I."
+    sdp, dagger = sdp_blocks(data)
+    beyond = beyond_blocks(data)
+    cal_blocks, cal_fields = calibration_blocks(data, cells)
+
+    # (a) E12
+    pe = (ps or {}).get("readings", {}).get("per-step", {})
+    floor_rows = [
+        [mode, f["task"], _mat(f["floor_diag"]), _mat(f["sigma_d_diag"]), num(f["min_eig_sigma_d_minus_floor"])]
+        for mode, e in (ps or {}).get("readings", {}).items()
+        for f in e["floors"]
+    ]
+    per_step_hcc = ""
+    if "hcc_status" in pe:
+        per_step_hcc = PER_STEP_HCC.substitute(
+            status=pe["hcc_status"], seconds=num(pe.get("hcc_seconds")), message=pe.get("hcc_message") or "no message"
         )
-    L.append("")
-    # (b) OSC gains and the reference
+    # (b) reference
     ref_rows = []
     for i, t in enumerate(st.tasks):
         p = PAPER_TABLE_I["targets"].get(i + 1)
         ref_rows.append(
             [t.name, _mat(targets[i]), _mat(p), _mat(None if p is None else np.asarray(targets[i]) - np.asarray(p))]
         )
-    L.append(
-        f"**(b) OSC gains and the reference.** The paper gives no OSC gains ('as in [3]'). Ours: "
-        f"K_p = {fmt_num(st.kp)}, K_d = {fmt_num(st.kd)}, damped-inverse λ = "
-        f"{tuple(float(x) for x in st.damping)}, null-space damping {fmt_num(st.posture_damping)}. The "
-        "noise-free reference (OSC w/o) therefore ends elsewhere than the paper's, and HCC's terminal "
-        "targets μ^d_N are ours, not the paper's:"
-    )
-    L.append("")
-    L += _md_table(["task", "our μ^d_N (OSC w/o)", "paper's μ_N", "difference"], ref_rows)
-    L.append("")
-    L.append(
-        "Both goals are mutually unreachable (|EE − pivot| would be 2.5 m > l1 + l2 = 2 m), so the arm is "
-        "driven near its stretched singularity, where the reference is sensitive to K_p, K_d and λ "
-        "(docs/method.md 8). Every mean and L2 error of Table I inherits this difference; the variances and "
-        "ratios depend on it less directly."
-    )
-    L.append("")
     # (c) cost
-    hcc = by_col.get("HCC w/")
-    c1, c2 = _cell(cells, "sdp1.optimal|SDP"), _cell(cells, "sdp2.optimal|SDP")
-    L.append(
-        "**(c) The cost (erratum E9).** We minimise E Σ_τ δx_iᵀ R_x δx_i + δu_iᵀ R_u δu_i of the "
-        "*deviations* from the reference (S-9; τ = 0..N; R_u = I_3 because the paper's 2×2 R_u1 is ill-sized, "
-        "E7); the paper penalises the *absolute* task state. Our optimal costs "
-        f"({fmt_num(c1.ours if c1 else None)}, {fmt_num(c2.ours if c2 else None)}) are therefore not "
-        "comparable with 6557.8 and 14099.5."
-    )
-    if hcc is not None:
+    c1 = next((c for c in cells if c.key == "sdp1.optimal|SDP"), None)
+    c2 = next((c for c in cells if c.key == "sdp2.optimal|SDP"), None)
+    abs_cost = MISSING
+    if "HCC w/" in cols:
         parts = []
         for i, t in enumerate(st.tasks):
-            a = absolute_state_cost(scenario, hcc, i)
+            a = absolute_state_cost(st, cols["HCC w/"], i)
             parts.append(
-                f"task {i + 1} ({t.name}): {fmt_num(a['linear'])} (linear model), "
-                f"{fmt_num(a['monte_carlo'])} (Monte-Carlo)"
+                f"task {i + 1} ({t.name}): {num(a['linear'])} (linear model), {num(a['monte_carlo'])} (Monte-Carlo)"
             )
-        L.append(
-            " For scale, the state part of a paper-style cost on the absolute task state, "
-            "E Σ_{τ=0}^{N} x_iᵀ R_x x_i, of our HCC closed loop is "
-            + "; ".join(parts)
-            + " — of the size of the paper's numbers, i.e. dominated by the fixed nominal trajectory, not "
-            "by anything the controller decides."
+        abs_cost = "; ".join(parts)
+    # (d) hierarchy
+    k = f"{tn[0]}>{tn[1]}" if len(tn) >= 2 else ""
+    e = {
+        "e1o": num(mo.get(f"{tn[0]}.e_mean")), "e2o": num(mo.get(f"{tn[-1]}.e_mean")),
+        "e1h": num(mh.get(f"{tn[0]}.e_mean")), "e2h": num(mh.get(f"{tn[-1]}.e_mean")),
+    }  # fmt: skip
+    ho, hh = mo.get(f"hv_frac.{k}"), mh.get(f"hv_frac.{k}")
+    hv_sentence = "" if ho is None or hh is None else (HV_MORE if hh > ho else HV_LESS).substitute(e)
+    # (e) linear vs MC
+    lin_parts = MISSING
+    if "HCC w/" in cols:
+        lin_parts = "; ".join(
+            f"{x['task']}: prediction/Σ^d = {num(x['pred_over_sigma_d'])}, "
+            f"Monte-Carlo/Σ^d = {num(x['mc_over_sigma_d'])}"
+            for x in linear_vs_mc(st, cols["HCC w/"])
         )
-    L.append("")
-    # (d) hierarchy claim
-    mh = mcol.get("HCC w/", {})
-    mo = mcol.get("OSC w/", {})
-    if len(tn) >= 2:
-        k = f"{tn[0]}>{tn[1]}"
-        L.append(
-            "**(d) The hierarchy claim (erratum E15).** The paper says HCC keeps the 1st-task error below "
-            "the 2nd-task error, but its own Table I gives 0.425 > 0.420 for HCC w/. Ours: OSC w/ "
-            f"{fmt_num(mo.get(f'{tn[0]}.l2_goal'))} vs {fmt_num(mo.get(f'{tn[1]}.l2_goal'))}, HCC w/ "
-            f"{fmt_num(mh.get(f'{tn[0]}.l2_goal'))} vs {fmt_num(mh.get(f'{tn[1]}.l2_goal'))}. These are "
-            "errors of the *mean* to the *goal*; HCC is constrained to the OSC w/o terminal mean, so its "
-            "mean error equals OSC w/o's up to nonlinear bias by construction and says nothing about the "
-            "hierarchy. The per-run normalised test (3.2) does: HV_frac = "
-            f"{fmt_num(mo.get(f'hv_frac.{k}'))} for OSC w/ and {fmt_num(mh.get(f'hv_frac.{k}'))} for HCC w/."
-        )
-        ho, hh = mo.get(f"hv_frac.{k}"), mh.get(f"hv_frac.{k}")
-        if ho is not None and hh is not None:
-            e1o, e2o = mo.get(f"{tn[0]}.e_mean"), mo.get(f"{tn[1]}.e_mean")
-            e1h, e2h = mh.get(f"{tn[0]}.e_mean"), mh.get(f"{tn[1]}.e_mean")
-            if hh > ho:
-                L.append(
-                    " By this per-run measure HCC w/ violates the hierarchy *more* often than OSC w/. The errors "
-                    "are normalised by each task's own bound: OSC w/ misses both bounds, the lower task much more "
-                    f"(E e = {fmt_num(e1o)} vs {fmt_num(e2o)}), whereas HCC w/ keeps the lower task inside its "
-                    f"bound and misses the higher one on the nonlinear plant (E e = {fmt_num(e1h)} vs "
-                    f"{fmt_num(e2h)}; promise kept ratios in 3.3). The linear-model solution ranks the tasks "
-                    "correctly (both bounds met); the nonlinear execution of task 1 is what loses it."
-                )
-            else:
-                L.append(
-                    f" By this per-run measure HCC w/ violates the hierarchy less often than OSC w/ (E e = "
-                    f"{fmt_num(e1h)} vs {fmt_num(e2h)} for HCC w/, {fmt_num(e1o)} vs {fmt_num(e2o)} for OSC w/)."
-                )
-        L.append("")
-    # (e) linear vs nonlinear
-    L.append(
-        "**(e) Linear guarantee vs nonlinear Monte-Carlo (docs/method.md 5, 10).** The terminal-covariance and "
-        "chance constraints hold on the linearised model (S-2) about the reference; Table I is a "
-        "Monte-Carlo on the nonlinear plant (the paper does not say on which model it measured; its own HCC "
-        "EE-x variance 0.021 > Σ^d = 0.02 suggests the nonlinear one)."
-    )
-    if hcc is not None:
-        parts = []
-        for e in linear_vs_mc(scenario, hcc):
-            parts.append(
-                f"{e['task']}: prediction/Σ^d = {fmt_num(e['pred_over_sigma_d'])}, Monte-Carlo/Σ^d = "
-                f"{fmt_num(e['mc_over_sigma_d'])}"
-            )
-        L.append(
-            " Here: " + "; ".join(parts) + ". The gap comes from the linearisation error of an aggressive "
-            "reference near the singularity (velocity channel, which the disturbance reconstruction of "
-            "P-38 does not see) and the curvature of the task map acting on the joint-space spread left "
-            f"free in the null directions (initial spread σ_q = {fmt_num(math.sqrt(st.q_cov[0, 0]))} rad; "
-            "docs/method.md 5)."
-        )
-    L.append("")
-    # (f) the OSC baseline behind every ratio
-    if mo:
-        t1, t2 = tn[0], tn[1] if len(tn) > 1 else tn[0]
-        axes1 = [
-            k.split("var_")[1]
-            for k in mo
-            if k.startswith(f"{t1}.var_") and "ratio" not in k and not k.endswith((".ci", ".ci_method"))
-        ]
-        v1 = [mo.get(f"{t1}.var_{a}") for a in axes1]
-        v2 = [
-            mo.get(k)
-            for k in mo
-            if k.startswith(f"{t2}.var_") and "ratio" not in k and not k.endswith((".ci", ".ci_method"))
-        ]
-        div = mo.get("diverged")
-        L.append(
-            "**(f) The OSC baseline behind every ratio.** 'Ratio' divides by OSC w/'s variance, and our OSC (gains "
-            "above) is not the paper's: our OSC w/ terminal variances are "
-            f"{_mat(v1)} (task 1) and {_mat(v2)} (task 2) against the paper's [1.236, 0.708] and 0.632, and our "
-            f"OSC w/ EE mean x is {fmt_num(mo.get(f'{t1}.mean_' + (axes1[0] if axes1 else 'x')))} against the "
-            "paper's 6.261 (its OSC overshoots the goal 4.5 by 1.76 m on average; ours does not). The ratios "
-            "therefore compare two different baselines; HCC's own variances (and the promise kept ratios) are "
-            "the comparable quantities."
-        )
-        if div:
-            L.append(
-                f" {int(div)} of the OSC w/ runs diverged (|x| > 10³ or non-finite) and are excluded from its "
-                "statistics (docs/method.md 7) and from the paired ratios; including them would only raise OSC's "
-                "variance, so the OSC w/ variances are lower bounds and our ratios upper bounds in that respect."
-            )
-        L.append("")
+    # (f) OSC baseline
+    from hccbench.metrics import axis_names
+
+    v1 = [mo.get(f"{tn[0]}.var_{a}") for a in axis_names(st.tasks[0].map)]
+    v2 = [mo.get(f"{tn[-1]}.var_{a}") for a in axis_names(st.tasks[-1].map)]
+    div = mo.get("diverged")
     # (g) SDP times
-    hi = sdp_task_info(hcc)
-    if hi:
-        la = meta.get("loadavg")
-        load = ""
-        if isinstance(la, dict) and la.get("start") is not None:
-            load = (
-                f" The machine is shared (2 cores; 1-min load average {fmt_num(la['start'][0], 3)} at the start "
-                f"and {fmt_num(la.get('end', [None])[0], 3)} at the end of this run), so wall times are upper "
-                "bounds for an idle machine."
-            )
-        tparts = ", ".join(
-            f"{d['name']}: {fmt_num(d['wall_time'])} s (back-end setup {fmt_num(d['setup_time'])} s, in the solver "
-            f"{fmt_num(d['solve_time'])} s{' incl. setup' if d['solve_includes_setup'] else ''}, "
-            f"{fmt_num(d['iterations'])} iterations)"
-            for d in hi
-        )
-        L.append(
-            f"**(g) SDP times.** `hcc` on `{meta.get('solver', '')}`: {tparts}; paper: 809.4 s and 188.4 s with "
-            "MOSEK. Our task 2 carries the preserved task-1 constraints (docs/method.md 3.5: terminal LMI and chance "
-            "LMIs of the higher task re-imposed), which the paper's formulation does not have, so its SDP is "
-            "larger than task 1's in rows although it has fewer variables." + load
-        )
-        L.append("")
-    L.append(
-        f"**(h) Model details the paper leaves open** (docs/method.md 8): uniform slender rods, semi-implicit "
-        f"Euler with {st.substeps} substeps, {n} joints q = [x_cart, θ1, θ2]; Σ^d on positions only (E8); "
-        "η_1 = η_2 = 0.99 with the nested ε rule; higher priorities preserved (3.5) with the 0.95 margin; "
-        "TV-LQR pre-stabilisation; the paper's sample size is unknown, so our confidence intervals are the "
-        "only statement of Monte-Carlo precision on either side."
+    hi = sdp_task_info(cols["HCC w/"].info) if "HCC w/" in cols else []
+    sdp_times = ", ".join(
+        f"{d['name']}: {num(d['wall_time'])} s (back-end setup {num(d['setup_time'])} s, in the solver "
+        f"{num(d['solve_time'])} s{' incl. setup' if d['solve_includes_setup'] else ''}, {num(d['iterations'])} "
+        "iterations)"
+        for d in hi
     )
-    L.append("")
-    return L
+    fields: dict[str, Any] = {
+        "task": st.name,
+        "horizon": st.horizon,
+        "paper_source": PAPER_SOURCE,
+        "samples": num(data.samples),
+        "seed": num(data.seed),
+        "ellipse": f"{ELLIPSE_LEVEL:.0%}",
+        "torque_limit": "none" if sc.torque_limit is None else _mat(sc.torque_limit),
+        "dt": st.dt,
+        "per_step_var": _mat(np.diag(st.W) * st.dt),
+        "per_step_loader": pe.get("loader", MISSING),
+        "per_step_hcc": per_step_hcc,
+        "kp": num(st.kp),
+        "kd": num(st.kd),
+        "damping": str(tuple(float(x) for x in st.damping)),
+        "posture_damping": num(st.posture_damping),
+        "cost1": num(c1.ours if c1 else None),
+        "cost2": num(c2.ours if c2 else None),
+        "abs_cost": abs_cost,
+        "l2o1": num(mo.get(f"{tn[0]}.l2_goal")),
+        "l2o2": num(mo.get(f"{tn[-1]}.l2_goal")),
+        "l2h1": num(mh.get(f"{tn[0]}.l2_goal")),
+        "l2h2": num(mh.get(f"{tn[-1]}.l2_goal")),
+        "hvo": num(ho),
+        "hvh": num(hh),
+        "hv_sentence": hv_sentence,
+        "linear_vs_mc": lin_parts,
+        "sigma_q": num(math.sqrt(st.q_cov[0, 0])),
+        "osc_var1": _mat(v1),
+        "osc_var2": _mat(v2),
+        "osc_mean_x": num(mo.get(f"{tn[0]}.mean_{axis_names(st.tasks[0].map)[0]}")),
+        "osc_diverged": OSC_DIVERGED.substitute(n=int(div)) if div else "",
+        "solver": data.solver,
+        "sdp_times": sdp_times or MISSING,
+        "paper_sdp_times": PAPER_SDP_TIMES,
+        "load": LOAD.substitute(load=num(load)) if load is not None else "",
+        "substeps": st.substeps,
+        "n_joints": sc.robot.n,
+        **cal_fields,
+    }
+    fail_items = [
+        f"`{c.cell['label']}` on `{c.spec.task}` ({c.spec.name}, back-end `{c.cell.get('solver') or MISSING}`): status "
+        f"`{c.cell['status']}` after {num(c.cell.get('prepare_time'))} s — {c.cell.get('error') or 'no message'}"
+        for c in data.failed
+    ]
+    missing = [s.name for s in COLUMN_SPECS if s.name not in cols and all(c.spec is not s for c in data.failed)]
+    if missing:
+        fail_items.append("columns without a cell in the store: " + ", ".join(missing))
+    blocks: dict[str, list[Block]] = {
+        "labelled": [Block("note", NOT_FULL.substitute(what="; ".join(labelled)))] if labelled else [],
+        "run_table": [Block("table", ["", ""], run_table)],
+        "banners": banners,
+        "cells_table": [
+            Block(
+                "table",
+                ["quantity", "column", "ours", "95 % CI", "CI method", "paper", "ours/paper", "note"],
+                [cell_row(c) for c in cells],
+            )
+        ],  # fmt: skip
+        "compact_table": [compact_table(cells)],
+        "sdp_table": sdp,
+        "sdp_dagger": [
+            Block(
+                "p",
+                "† setup + solve exceeds the task's wall time: this back-end's reported solve time includes its "
+                "setup (Clarabel's own `solve_time` always does; the mark is set where the sum visibly exceeds the "
+                "wall time), so the solve phase alone is about solve − setup.",
+            )
+        ]
+        if dagger
+        else [],  # fmt: skip
+        **beyond,
+        "fig1": [Block("img", fig1.name, "Fig. 1")],
+        "fig2": [Block("img", fig2.name, "Fig. 2")],
+        "floor_table": [
+            Block("table", ["reading", "task", "noise floor (diag)", "Σ^d (diag)", "λ_min(Σ^d − floor)"], floor_rows)
+        ]
+        if floor_rows
+        else [],  # fmt: skip
+        "reference_table": [Block("table", ["task", "our μ^d_N (OSC w/o)", "paper's μ_N", "difference"], ref_rows)],
+        "calibration": cal_blocks,
+        "failures": [Block("ul", fail_items)] if fail_items else [Block("p", "None: every cell of the suite is ok.")],
+        "provenance": provenance_blocks(env),
+    }
+    payload = {
+        "source": PAPER_SOURCE,
+        "samples": data.samples,
+        "seed": data.seed,
+        "horizon": st.horizon,
+        "task": st.name,
+        "solver": data.solver,
+        "cells": [c.as_dict() for c in cells],
+        "linear_vs_mc": {
+            name: linear_vs_mc(data.scenarios[cols[name].spec.task].stack, cols[name])
+            for name in ("HCC w/", "HCC-SF w/", "HCC w/ (calibrated reference)")
+            if name in cols
+        },
+        "calibration": {
+            "task": CALIBRATED_TASK,
+            "tolerance_m": CALIBRATION_TOL,
+            "paper_osc_wo": list(PAPER_OSC_WO),
+            "gains": (
+                {
+                    "kp": data.scenarios[CALIBRATED_TASK].stack.kp,
+                    "kd": data.scenarios[CALIBRATED_TASK].stack.kd,
+                    "damping": list(data.scenarios[CALIBRATED_TASK].stack.damping),
+                }
+                if CALIBRATED_TASK in data.scenarios
+                else None
+            ),
+        },  # fmt: skip
+        "per_step": ps,
+        "failed": [
+            {"label": c.cell["label"], "task": c.spec.task, "status": c.cell["status"], "message": c.cell.get("error")}
+            for c in data.failed
+        ],  # fmt: skip
+    }
+    return from_template(load_template(TEMPLATE), fields, blocks), payload
 
 
-# ============================================================================================ the runner
-@dataclass
-class PaperRun:
-    """What :func:`run_paper` returns.
-
-    Attributes:
-        scenario: The scenario.
-        runs: Runs by label (``osc w/o``, ``osc``, ``hcc[solver]``, ``hcc-sf[solver]``).
-        metrics: :func:`hccbench.metrics.compute_metrics` output by label.
-        meta: Provenance (see :func:`write_paper_report`).
-    """
-
-    scenario: Scenario
-    runs: dict[str, ControllerRun]
-    metrics: dict[str, dict[str, Any]]
-    meta: dict[str, Any] = field(default_factory=dict)
-
-
-def paper_stack(task: str = "dipc_paper", horizon: int | None = None, chance: str | None = None) -> TaskStack:
-    """The paper's task stack, optionally at another horizon or chance form (tests, quick looks)."""
-    from hccbench.taskfile import resolve_task
-
-    stack = resolve_task(task)
-    over: dict[str, Any] = {}
-    if horizon is not None:
-        if horizon < 2:
-            raise UsageError(f"horizon must be an integer >= 2, got {horizon}")
-        over["horizon"] = int(horizon)
-    if chance is not None:
-        if chance not in ("lmax", "trace", "off"):
-            raise UsageError(f"chance '{chance}' is not one of lmax, trace, off")
-        over["hcc"] = {"chance": chance}
-    return stack.with_overrides(**over) if over else stack
-
-
-def check_samples(samples: int) -> None:
-    """Raise :class:`UsageError` unless ``samples`` >= 2 (variances need two runs)."""
-    if samples < 2:
-        raise UsageError(f"--samples must be an integer >= 2 (variances need two runs), got {samples}")
-
-
-def run_paper(
-    samples: int = 1000,
-    seed: int = 0,
-    solver: str = "clarabel",
+def write_paper_report(
+    directory: str | Path,
+    out_dir: str | Path,
     *,
-    stack: TaskStack | None = None,
-    include_sf: bool = True,
-    per_step: bool = True,
+    allow_dirty: bool = False,
     command: str = "",
-) -> PaperRun:
-    """Run the paper comparison: OSC w/o, OSC w/, ``hcc`` (and ``hcc-sf``) on one noise bank.
+    per_step: bool = True,
+) -> Path:
+    """Render ``out_dir/README.md``, ``table1.json``, ``fig1_tasks.png`` and ``fig2_terminal.png`` from a store.
 
     Args:
-        samples: Monte-Carlo runs per controller.
-        seed: Noise-bank seed.
-        solver: SDP back-end spec for ``hcc`` and ``hcc-sf``.
-        stack: Task stack (default: ``dipc_paper`` as registered).
-        include_sf: Also run ``hcc-sf`` (an extra column; never replaces ``hcc``).
-        per_step: Also run the per-step noise check of erratum E12 (:func:`per_step_reading`).
-        command: The command line, for the report.
+        directory: Output directory of ``hccbench run --suite paper`` (holds ``results.sqlite``).
+        out_dir: Report directory (created).
+        allow_dirty: Render from a modified tree, or from cells a modified tree computed (recorded, with a banner).
+        command: The render command line, for the provenance table.
+        per_step: Compute the E12 per-step check (:func:`per_step_reading`).
 
     Returns:
-        The runs, metrics and provenance.
-    """
-    from hccbench.evaluate import evaluate
-    from hccbench.scenario import build_scenario
-
-    check_samples(samples)
-    t0 = time.perf_counter()
-    load0 = _loadavg()
-    stack = stack if stack is not None else paper_stack()
-    sc = build_scenario(stack)
-    requests: list[tuple[str, str | None, dict[str, Any]]] = [("osc", None, {}), ("hcc", solver, {})]
-    if include_sf:
-        # hcc-sf solves its own hierarchy definition (higher priorities fixed as state-feedback gains,
-        # docs/method.md 11); with the paper stack's "noise" hierarchy it would return "unsupported".
-        requests.append(("hcc-sf", solver, {"hierarchy": "state"}))
-    comp = evaluate(stack, seed, samples, requests, scenario=sc)
-    runs = {r.label: r for r in comp.runs}
-    state = provenance.git_state()
-    meta: dict[str, Any] = {
-        "command": command,
-        "samples": samples,
-        "seed": seed,
-        "solver": solver,
-        "git": state.label,
-        "git_state": {"commit": state.commit, "dirty": state.dirty, "changed": state.changed},
-        "notes": [],
-    }
-    for r in comp.runs:
-        if r.controller == "hcc-sf" and r.status != "ok":
-            meta["notes"].append(
-                f"`hcc-sf` did not produce a run (status `{r.status}`); its extra column is "
-                "omitted, the `hcc` columns are unaffected."
-            )
-    if per_step:
-        try:
-            meta["per_step"] = per_step_reading(stack, solver)
-        except HccbenchError as exc:  # pragma: no cover - reported, never fatal
-            meta["notes"].append(f"per-step check failed: {exc}")
-    meta["provenance"] = provenance.provenance(state=state)
-    meta["wall_time"] = time.perf_counter() - t0
-    meta["loadavg"] = {"start": load0, "end": _loadavg()}
-    return PaperRun(sc, runs, comp.metrics, meta)
-
-
-def save_runs(path: str | Path, pr: PaperRun) -> Path:
-    """Pickle a :class:`PaperRun` (stack, runs, metrics, meta, reference rollout) to re-render the report later.
-
-    The scenario itself is not pickled (it holds the Pinocchio model); :func:`load_runs` rebuilds it from the
-    stack and checks that the rebuilt reference rollout equals the saved one.
-    """
-    import pickle
-
-    p = Path(path)
-    p.parent.mkdir(parents=True, exist_ok=True)
-    blob = {
-        "stack": pr.scenario.stack,
-        "X_ref": pr.scenario.X_ref,
-        "runs": pr.runs,
-        "metrics": pr.metrics,
-        "meta": pr.meta,
-    }
-    with p.open("wb") as f:
-        pickle.dump(blob, f, protocol=pickle.HIGHEST_PROTOCOL)
-    return p
-
-
-def load_runs(path: str | Path) -> PaperRun:
-    """Load a :func:`save_runs` file (only load files you wrote: this is a pickle).
+        The path of ``README.md``.
 
     Raises:
-        UsageError: The file does not exist, or the rebuilt reference rollout differs from the saved one
-            (the code or the task file changed since the runs were saved).
+        UsageError: No usable store (see :func:`load_paper_data`), or a modified tree without ``allow_dirty``.
     """
-    import pickle
+    state = provenance.git_state()
+    provenance.require_clean(state, allow_dirty, "hccbench report --template paper")
+    data = load_paper_data(directory)
+    run_git = (data.run.get("environment") or {}).get("git") or {}
+    if run_git.get("dirty") and not allow_dirty:
+        raise UsageError(
+            f"the cells in '{directory}' were computed from a modified work tree ('{run_git.get('label')}'); run the "
+            "suite again from a clean checkout, or pass --allow-dirty"
+        )
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    blocks, payload = build_paper_report(data, out, command=command, state=state, per_step=per_step)
+    readme = out / "README.md"
+    readme.write_text(provenance.portable_text(render_markdown(blocks)), encoding="utf-8")
+    (out / "table1.json").write_text(dumps(provenance.portable(payload)) + "\n", encoding="utf-8")
+    return readme
 
-    from hccbench.scenario import build_scenario
 
-    p = Path(path)
-    if not p.is_file():
-        raise UsageError(f"--from-runs: no such file '{p}'")
-    with p.open("rb") as f:
-        blob = pickle.load(f)  # noqa: S301 - our own cache file
-    sc = build_scenario(blob["stack"])
-    if sc.X_ref.shape != blob["X_ref"].shape or not np.allclose(sc.X_ref, blob["X_ref"], rtol=0, atol=1e-12):
-        raise UsageError(f"--from-runs: '{p}' is stale (the reference rollout changed since it was saved)")
-    return PaperRun(sc, blob["runs"], blob["metrics"], dict(blob["meta"]))
+def report_command(args: argparse.Namespace) -> int:
+    """``hccbench report DIR --template paper --out OUT [--allow-dirty]``."""
+    out = getattr(args, "out", None)
+    if not out:
+        raise UsageError("--template paper needs --out (the report directory, e.g. reports/paper)")
+    cmd = "hccbench " + " ".join(sys.argv[1:]) if sys.argv and sys.argv[0].endswith("hccbench") else ""
+    path = write_paper_report(args.dir, out, allow_dirty=bool(getattr(args, "allow_dirty", False)), command=cmd)
+    print(path)
+    return 0
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """``python -m hccbench.paper --samples 1000 --seed 0 --out reports/paper [--solver clarabel]``."""
+    """``python -m hccbench.paper [--samples S] [--seed K] [--runs DIR] [--out OUT]``: run the suite, then render.
+
+    Equivalent to ``hccbench run --suite paper --out DIR [--samples S --seed K --horizon N --solver B]`` followed by
+    ``hccbench report DIR --template paper --out OUT``.
+    """
+    from hccbench import cli
+
     p = argparse.ArgumentParser(prog="python -m hccbench.paper", description=__doc__.splitlines()[0])
-    p.add_argument("--samples", type=int, default=1000, help="Monte-Carlo runs per controller (default 1000)")
-    p.add_argument("--seed", type=int, default=0, help="noise-bank seed (default 0)")
-    p.add_argument("--out", default="reports/paper", help="output directory (default reports/paper)")
-    p.add_argument("--solver", default="clarabel", help="SDP back-end spec (default clarabel)")
-    p.add_argument("--task", default="dipc_paper", help="task stack (default dipc_paper)")
+    p.add_argument("--samples", type=int, default=None, help="Monte-Carlo runs per controller (suite: 1000)")
+    p.add_argument("--seed", type=int, default=None, help="noise-bank seed (suite: 0)")
     p.add_argument("--horizon", type=int, default=None, help="override N (labelled in the report)")
-    p.add_argument("--chance", default=None, choices=("lmax", "trace", "off"), help="override the chance form")
-    p.add_argument("--no-sf", action="store_true", help="do not run the extra hcc-sf column")
-    p.add_argument("--no-per-step", action="store_true", help="skip the per-step noise (E12) check")
-    p.add_argument("--save-runs", default=None, help="also pickle the runs there (to re-render without re-running)")
-    p.add_argument("--from-runs", default=None, help="re-render the report from a --save-runs file (no runs)")
-    p.add_argument(
-        "--allow-dirty",
-        action="store_true",
-        help="write the report from a work tree with uncommitted changes (recorded as '+dirty', with a "
-        "banner); without it a modified tree is refused",
-    )
+    p.add_argument("--solver", default=None, help="SDP back-end spec (suite: clarabel)")
+    p.add_argument("--runs", default="runs/paper", help="store directory of the run (default runs/paper)")
+    p.add_argument("--out", default="reports/paper", help="report directory (default reports/paper)")
+    p.add_argument("--jobs", type=int, default=None, help="worker processes (default: the cores)")
+    p.add_argument("--allow-dirty", action="store_true", help="render from a modified work tree ('+dirty', banner)")
     args = p.parse_args(argv)
     try:
-        from hccbench.conic import make_solver
-
-        # a report names the commit that produced it: a modified tree is refused unless --allow-dirty (then the
-        # report says '+dirty' and carries a banner); checked after the arguments, before any work
-        state = provenance.git_state()
-        if args.from_runs:
-            pr = load_runs(args.from_runs)
-            provenance.require_clean(state, args.allow_dirty, "python -m hccbench.paper")
-            pr.meta.setdefault("notes", []).append(
-                f"Rendered from saved runs (`--from-runs`) at commit `{state.label}`; the command above produced "
-                f"them at `{pr.meta.get('git', 'unknown')}`."
-            )
-            if state.dirty:
-                pr.meta["git_state"] = {"commit": state.commit, "dirty": True, "changed": state.changed}
-        else:
-            make_solver(args.solver)  # a bad back-end name fails here with the valid ones
-            stack = paper_stack(args.task, args.horizon, args.chance)
-            check_samples(args.samples)
-            provenance.require_clean(state, args.allow_dirty, "python -m hccbench.paper")
-            cmd = "python -m hccbench.paper " + " ".join(sys.argv[1:] if argv is None else list(argv))
-            cmd = provenance.portable_text(cmd)
-            pr = run_paper(
-                args.samples,
-                args.seed,
-                args.solver,
-                stack=stack,
-                include_sf=not args.no_sf,
-                per_step=not args.no_per_step,
-                command=cmd.strip(),
-            )
-            if args.save_runs:
-                save_runs(args.save_runs, pr)
-        path = write_paper_report(args.out, pr.scenario, pr.runs, pr.metrics, pr.meta)
+        # a report names the commit that produced it: refused before any work unless --allow-dirty
+        provenance.require_clean(provenance.git_state(), args.allow_dirty, "python -m hccbench.paper")
     except HccbenchError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
-    print(path)
-    return 0
+    run = ["run", "--suite", "paper", "--out", args.runs, "--plain", "--no-report", "--allow-failures"]
+    for flag, v in (("--samples", args.samples), ("--seed", args.seed), ("--horizon", args.horizon),
+                    ("--solver", args.solver), ("--jobs", args.jobs)):  # fmt: skip
+        if v is not None:
+            run += [flag, str(v)]
+    rc = cli.main(run)
+    if rc not in (0, 3):
+        return rc
+    rep = [
+        "report",
+        args.runs,
+        "--template",
+        "paper",
+        "--out",
+        args.out,
+        *(["--allow-dirty"] if args.allow_dirty else []),
+    ]
+    return cli.main(rep)
 
 
 if __name__ == "__main__":

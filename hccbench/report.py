@@ -29,6 +29,7 @@ from typing import Any
 from hccbench.backend_stats import SHIFT_S, problem_times, sdp_problems, shifted_geometric_mean
 from hccbench.cellgroups import RATIO_REFERENCE, Group, group_name, group_title, groups
 from hccbench.document import Block, from_template, load_template, render_html, render_markdown
+from hccbench.errors import UsageError
 from hccbench.fmt import MISSING, fraction, num, squared, with_ci
 from hccbench.report_plots import write_plots
 from hccbench.report_sections import diagnostics_blocks, environment, provenance_blocks
@@ -573,11 +574,29 @@ def write_report(directory: str | os.PathLike[str], formats: str | Sequence[str]
     return out.get("html", out.get("md", d / "report.md"))
 
 
-def report_command(args: argparse.Namespace) -> int:
-    """``hccbench report DIR [--format md|html]``: write the report(s) and print their paths.
+# Study templates of ``hccbench report DIR --template NAME --out OUT``: NAME -> "module:function" taking the
+# parsed arguments (the study renders its own template, hccbench/templates/NAME.md, from the store).
+STUDY_TEMPLATES: dict[str, str] = {"paper": "hccbench.paper:report_command"}
 
-    Without ``--format`` (or with ``both``) both files are written.
+
+def report_command(args: argparse.Namespace) -> int:
+    """``hccbench report DIR [--format md|html] [--template NAME --out OUT]``: write the report(s), print the paths.
+
+    Without ``--format`` (or with ``both``) both files are written. ``--template`` other than ``sweep`` renders a
+    study's report (:data:`STUDY_TEMPLATES`) into ``--out``.
+
+    Raises:
+        UsageError: An unknown template (the message lists the valid ones).
     """
+    template = getattr(args, "template", None) or TEMPLATE
+    if template != TEMPLATE:
+        if template not in STUDY_TEMPLATES:
+            valid = ", ".join([TEMPLATE, *sorted(STUDY_TEMPLATES)])
+            raise UsageError(f"unknown report template '{template}' (valid: {valid})")
+        import importlib
+
+        module, _, func = STUDY_TEMPLATES[template].partition(":")
+        return int(getattr(importlib.import_module(module), func)(args) or 0)
     f = getattr(args, "format", None)
     formats = FORMATS if f in (None, "both") else (f,)
     write_report(args.dir, formats)

@@ -13,6 +13,7 @@ iterations, set-up and solve time, objective (only for an ok status), residual c
 
 from __future__ import annotations
 
+import os
 from collections.abc import Iterable, Mapping
 from typing import Any
 
@@ -33,7 +34,8 @@ def environment(solver_specs: Iterable[str] = ()) -> dict[str, Any]:
     """Software and hardware description stored with every ``hccbench run`` and printed in reports.
 
     :func:`hccbench.provenance.provenance` (git commit and clean-tree flag, versions, host-free machine
-    summary, UTC date) plus the versions of the SDP back-ends the run uses, with the machine's fields also at
+    summary, UTC date) plus the versions of the SDP back-ends the run uses and the 1, 5, 15-minute load averages
+    (``loadavg``), with the machine's fields also at
     the top level (``cpu``, ``cores``, ``memory_gib``, ``platform``, ``python``, ``blas``) for the readers of
     the older flat record.
 
@@ -48,8 +50,13 @@ def environment(solver_specs: Iterable[str] = ()) -> dict[str, Any]:
             solvers[spec] = f"unavailable ({type(exc).__name__})"
     prov = provenance.provenance((*provenance.DISTRIBUTIONS, *EXTRA_DISTRIBUTIONS))
     m = prov["machine"]
+    try:
+        load = [float(x) for x in os.getloadavg()]  # 1, 5, 15-minute load averages when the run starts
+    except (OSError, AttributeError):
+        load = None
     return {
         **prov,
+        "loadavg": load,
         "solvers": solvers,
         "cpu": m.get("cpu"),
         "cores": m.get("logical_cores"),

@@ -47,6 +47,16 @@ DB_NAME = "results.sqlite"
 # Reserved ``samples.task`` name: the (S, N) clipped torque components per run and stage (``Rollouts.clipped``),
 # stored next to the terminal positions so that the clip metrics can be recounted from the store (issue 7).
 CLIPPED_KEY = "__clipped__"
+# Reserved ``samples.task`` names of per-stage summaries (``<prefix><task>``), for study reports that draw
+# trajectories (the paper's Fig. 1) without storing every run's trajectory: over the runs that did not diverge,
+# the per-stage mean (N+1, 2n_i) and unbiased covariance (N+1, (2n_i)²) of the task state [ϑ; J q̇], and the
+# linear-model prediction's mean and covariance of the same shapes (HCC variants). Every reserved name starts
+# with :data:`RESERVED_PREFIX`; :meth:`Store.terminal` leaves them out.
+RESERVED_PREFIX = "__"
+STAGE_MEAN_PREFIX = "__stage_mean__/"
+STAGE_COV_PREFIX = "__stage_cov__/"
+PRED_MEAN_PREFIX = "__pred_mean__/"
+PRED_COV_PREFIX = "__pred_cov__/"
 
 # Columns of ``cells`` in order; (name, SQL type).
 CELL_COLUMNS: tuple[tuple[str, str], ...] = (
@@ -378,9 +388,35 @@ class Store:
         for task, rows, cols, data in self.conn.execute(
             "SELECT task, rows, cols, data FROM samples WHERE cell_key=?", (cell_key,)
         ):
-            if task == CLIPPED_KEY:
+            if task.startswith(RESERVED_PREFIX):
                 continue
             out[task] = np.frombuffer(data, dtype="<f8").reshape(rows, cols).copy()
+        return out
+
+    def stage_summaries(self, cell_key: str) -> dict[str, dict[str, np.ndarray]]:
+        """Per-stage summaries of one cell by kind and task (the reserved names above; empty if not stored).
+
+        Returns:
+            ``{"stage_mean": {task: (N+1, d)}, "stage_cov": {task: (N+1, d, d)}, "pred_mean": ...,
+            "pred_cov": ...}`` with ``d = 2 n_i``, only the kinds stored.
+        """
+        kinds = {
+            STAGE_MEAN_PREFIX: "stage_mean",
+            STAGE_COV_PREFIX: "stage_cov",
+            PRED_MEAN_PREFIX: "pred_mean",
+            PRED_COV_PREFIX: "pred_cov",
+        }
+        out: dict[str, dict[str, np.ndarray]] = {}
+        for name, rows, cols, data in self.conn.execute(
+            "SELECT task, rows, cols, data FROM samples WHERE cell_key=?", (cell_key,)
+        ):
+            for prefix, kind in kinds.items():
+                if name.startswith(prefix):
+                    a = np.frombuffer(data, dtype="<f8").reshape(rows, cols).copy()
+                    if kind.endswith("cov"):
+                        d = int(round(math.sqrt(cols)))
+                        a = a.reshape(rows, d, d)
+                    out.setdefault(kind, {})[name.removeprefix(prefix)] = a
         return out
 
     def clipped(self, cell_key: str) -> np.ndarray | None:

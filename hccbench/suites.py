@@ -264,11 +264,21 @@ def default_suite() -> Suite:
 
 
 def paper_suite() -> Suite:
-    """The ``paper`` suite: the paper's DIPC scenario (Table I) at the file's N = 30."""
+    """The ``paper`` suite: the paper's DIPC scenario (Table I) at the file's N = 30, and its calibrated reference.
+
+    ``dipc_paper``: osc w/o, osc, hcc (the paper's formulation) and hcc-sf beside it; ``dipc_paper_calibrated``
+    (OSC gains calibrated to the paper's OSC w/o terminal means, :mod:`hccbench.calibration`): osc w/o, osc and
+    hcc solved on that calibrated reference. 1000 runs, seed 0; rendered by ``hccbench report DIR --template
+    paper`` (:mod:`hccbench.paper`).
+    """
     return Suite(
         "paper",
-        "the paper's DIPC scenario (Table I): osc w/o, osc, hcc (and hcc-sf beside it); 1000 runs",
-        (SuiteEntry("dipc_paper", (_c("osc"), _c("hcc"), _c("hcc-sf", **SF_STATE)), samples=1000, seeds=(0,)),),
+        "the paper's DIPC scenario (Table I): osc w/o, osc, hcc (and hcc-sf beside it), and osc, hcc on the "
+        "calibrated OSC reference; 1000 runs",
+        (
+            SuiteEntry("dipc_paper", (_c("osc"), _c("hcc"), _c("hcc-sf", **SF_STATE)), samples=1000, seeds=(0,)),
+            SuiteEntry("dipc_paper_calibrated", (_c("osc"), _c("hcc")), samples=1000, seeds=(0,)),
+        ),
         (_c("osc"), _c("hcc")),
     )
 
