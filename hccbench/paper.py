@@ -164,6 +164,11 @@ LOAD = string.Template(
     "bounds for an idle machine."
 )
 NOT_FULL = string.Template("**Not the full paper configuration:** ${what}.")
+SDP_DAGGER = (
+    "† setup + solve exceeds the task's wall time: this back-end's reported solve time includes its setup "
+    "(Clarabel's own `solve_time` always does; the mark is set where the sum visibly exceeds the wall time), so the "
+    "solve phase alone is about solve − setup."
+)
 
 
 # ============================================================================================ store data
@@ -265,14 +270,14 @@ def load_paper_data(directory: str | Path) -> PaperData:
         raise UsageError(f"no results store in '{d}' (run `hccbench run --suite paper --out {d}` first)")
     try:
         runs = store.runs()
-        plan = next(
-            (
-                r
-                for r in reversed(runs)
-                if PAPER_TASK in ((r.get("settings") or {}).get("plan") or {}).get("stacks", {})
-            ),
-            None,
-        )
+
+        def has_paper(r: Mapping[str, Any]) -> bool:
+            return PAPER_TASK in (((r.get("settings") or {}).get("plan") or {}).get("stacks") or {})
+
+        # the last run of the paper suite (else the last run that had the paper stack, e.g. a --task run)
+        mine = [r for r in runs if has_paper(r)]
+        plan = next((r for r in reversed(mine) if (r.get("settings") or {}).get("suite") == "paper"), None)
+        plan = plan or (mine[-1] if mine else None)
         if plan is None:
             raise UsageError(
                 f"the store in '{d}' has no run of task '{PAPER_TASK}' (run `hccbench run --suite paper --out {d}`)"
@@ -298,7 +303,8 @@ def load_paper_data(directory: str | Path) -> PaperData:
         columns: dict[str, Column] = {}
         failed: list[Column] = []
         for spec in COLUMN_SPECS:
-            cell = next((c for c in cells if _fills(spec, c)), None)
+            # the newest cell of a column: a store may also hold cells of older code (other keys, same plan)
+            cell = max((c for c in cells if _fills(spec, c)), key=lambda c: c["finished_at"] or 0.0, default=None)
             if cell is None:
                 continue
             col = Column(spec, cell)
@@ -1052,45 +1058,21 @@ def _command(argv: Any) -> str:
     return provenance.portable_text(" ".join([head, *map(str, argv[1:])]))
 
 
-def build_paper_report(
-    data: PaperData, out: Path, *, command: str = "", state: provenance.GitState | None = None, per_step: bool = True
-) -> tuple[list[Block], dict[str, Any]]:
-    """The report's blocks (template ``paper``) and the ``table1.json`` payload; writes the two figures into ``out``.
-
-    Args:
-        data: :func:`load_paper_data` of the store.
-        out: Output directory (figures are written here).
-        command: The render command line, for the provenance table.
-        state: Git state of the rendering checkout (None: read here).
-        per_step: Compute the E12 per-step check (one ``hcc`` attempt on the per-step stack, about a second).
-    """
-    from hccbench.report_sections import provenance_blocks
-
-    sc = data.scenario
-    st = sc.stack
-    state = state if state is not None else provenance.git_state()
+def run_blocks(data: PaperData, state: provenance.GitState, command: str) -> dict[str, list[Block]]:
+    """The banner of a reduced configuration, the run's provenance table and the modified-tree banners."""
+    st = data.scenario.stack
     env = data.run.get("environment") or {}
     run_git = env.get("git") if isinstance(env.get("git"), Mapping) else {}
-    cells = table_cells(st, data.columns)
-    cols = data.columns
-    mh, mo = (cols[c].metrics if c in cols else {} for c in ("HCC w/", "OSC w/"))
-    tn = [t.name for t in st.tasks]
-    targets = sc.terminal_targets()
-    fig1 = figure_tasks(out / "fig1_tasks.png", sc, cols)
-    fig2 = figure_terminal(out / "fig2_terminal.png", sc, cols)
-    ps = per_step_reading(st, data.solver or "clarabel") if per_step else None
-
     labelled = []
     if st.horizon != 30:
         labelled.append(f"horizon N = {st.horizon} instead of the paper's 30")
     if st.hcc.get("chance", "lmax") == "off":
         labelled.append("chance constraints OFF")
-    if "HCC w/" not in cols:
+    if "HCC w/" not in data.columns:
         labelled.append("the `hcc` run FAILED (see Failures) — HCC columns are empty")
-    load = (env.get("loadavg") or [None])[0] if isinstance(env.get("loadavg"), list) else None
     started, finished = data.run.get("started_at"), data.run.get("finished_at")
     wall = None if started is None or finished is None else float(finished) - float(started)
-    run_table = [
+    rows = [
         ["run command", f"`{_command(data.run.get('argv'))}`"],
         ["render command", f"`{provenance.portable_text(command)}`" if command else MISSING],
         ["Monte-Carlo runs per controller", num(data.samples)],
@@ -1102,7 +1084,7 @@ def build_paper_report(
         ["git commit of the run", f"`{run_git.get('label') or 'unknown'}`"],
         ["git commit of the rendering", f"`{state.label}`"],
         ["wall time of the run", num(wall, "s")],
-        ["1-min load average at the start", num(load)],
+        ["1-min load average at the start", num(_load(data))],
         ["confidence intervals", "95 %; methods per cell (t: Student-t of the mean; chi-square: of the variance; "
          "bootstrap-percentile(-paired): 1000 resamples over runs, paired = same indices for HCC and OSC; "
          "clopper-pearson: of a fraction)"],
@@ -1111,13 +1093,31 @@ def build_paper_report(
     if state.dirty:
         banners.append(Block("note", provenance.dirty_banner(state).removeprefix("> ")))
     if run_git.get("dirty"):
-        banners.append(
-            Block("note", f"**The cells were computed from a modified work tree** (`{run_git.get('label')}`).")
-        )
-    sdp, dagger = sdp_blocks(data)
-    beyond = beyond_blocks(data)
-    cal_blocks, cal_fields = calibration_blocks(data, cells)
+        banners.append(Block("note", f"**The cells were computed from a modified work tree** (`{run_git['label']}`)."))
+    return {
+        "labelled": [Block("note", NOT_FULL.substitute(what="; ".join(labelled)))] if labelled else [],
+        "run_table": [Block("table", ["", ""], rows)],
+        "banners": banners,
+    }
 
+
+def _load(data: PaperData) -> float | None:
+    la = (data.run.get("environment") or {}).get("loadavg")
+    return float(la[0]) if isinstance(la, list) and la else None
+
+
+def discussion(
+    data: PaperData, cells: Sequence[Cell], ps: Mapping[str, Any] | None
+) -> tuple[dict[str, Any], dict[str, list[Block]]]:
+    """The numbers of section 5 (the template's prose) and its two tables (noise floors, reference ends)."""
+    from hccbench.metrics import axis_names
+
+    sc = data.scenario
+    st = sc.stack
+    cols = data.columns
+    mh, mo = (cols[c].metrics if c in cols else {} for c in ("HCC w/", "OSC w/"))
+    hcc = cols.get("HCC w/")
+    tn = [t.name for t in st.tasks]
     # (a) E12
     pe = (ps or {}).get("readings", {}).get("per-step", {})
     floor_rows = [
@@ -1127,143 +1127,96 @@ def build_paper_report(
     ]
     per_step_hcc = ""
     if "hcc_status" in pe:
-        per_step_hcc = PER_STEP_HCC.substitute(
-            status=pe["hcc_status"], seconds=num(pe.get("hcc_seconds")), message=pe.get("hcc_message") or "no message"
-        )
-    # (b) reference
+        msg = pe.get("hcc_message") or "no message"
+        per_step_hcc = PER_STEP_HCC.substitute(status=pe["hcc_status"], seconds=num(pe.get("hcc_seconds")), message=msg)
+    # (b) the reference's end against the paper's
+    targets = sc.terminal_targets()
     ref_rows = []
     for i, t in enumerate(st.tasks):
         p = PAPER_TABLE_I["targets"].get(i + 1)
-        ref_rows.append(
-            [t.name, _mat(targets[i]), _mat(p), _mat(None if p is None else np.asarray(targets[i]) - np.asarray(p))]
-        )
+        diff = None if p is None else np.asarray(targets[i]) - np.asarray(p)
+        ref_rows.append([t.name, _mat(targets[i]), _given(p) if p else MISSING, _mat(diff)])
     # (c) cost
-    c1 = next((c for c in cells if c.key == "sdp1.optimal|SDP"), None)
-    c2 = next((c for c in cells if c.key == "sdp2.optimal|SDP"), None)
+    c1, c2 = (next((c for c in cells if c.key == f"sdp{i}.optimal|SDP"), None) for i in (1, 2))
     abs_cost = MISSING
-    if "HCC w/" in cols:
+    if hcc is not None:
         parts = []
         for i, t in enumerate(st.tasks):
-            a = absolute_state_cost(st, cols["HCC w/"], i)
+            a = absolute_state_cost(st, hcc, i)
             parts.append(
                 f"task {i + 1} ({t.name}): {num(a['linear'])} (linear model), {num(a['monte_carlo'])} (Monte-Carlo)"
             )
         abs_cost = "; ".join(parts)
     # (d) hierarchy
-    k = f"{tn[0]}>{tn[1]}" if len(tn) >= 2 else ""
+    k = f"{tn[0]}>{tn[-1]}"
     e = {
         "e1o": num(mo.get(f"{tn[0]}.e_mean")), "e2o": num(mo.get(f"{tn[-1]}.e_mean")),
         "e1h": num(mh.get(f"{tn[0]}.e_mean")), "e2h": num(mh.get(f"{tn[-1]}.e_mean")),
     }  # fmt: skip
     ho, hh = mo.get(f"hv_frac.{k}"), mh.get(f"hv_frac.{k}")
     hv_sentence = "" if ho is None or hh is None else (HV_MORE if hh > ho else HV_LESS).substitute(e)
-    # (e) linear vs MC
-    lin_parts = MISSING
-    if "HCC w/" in cols:
-        lin_parts = "; ".join(
+    # (e) linear vs Monte-Carlo
+    lin = MISSING
+    if hcc is not None:
+        lin = "; ".join(
             f"{x['task']}: prediction/Σ^d = {num(x['pred_over_sigma_d'])}, "
             f"Monte-Carlo/Σ^d = {num(x['mc_over_sigma_d'])}"
-            for x in linear_vs_mc(st, cols["HCC w/"])
+            for x in linear_vs_mc(st, hcc)
         )
-    # (f) OSC baseline
-    from hccbench.metrics import axis_names
-
-    v1 = [mo.get(f"{tn[0]}.var_{a}") for a in axis_names(st.tasks[0].map)]
-    v2 = [mo.get(f"{tn[-1]}.var_{a}") for a in axis_names(st.tasks[-1].map)]
+    # (f) the OSC baseline, (g) SDP times
+    ax1, ax2 = axis_names(st.tasks[0].map), axis_names(st.tasks[-1].map)
     div = mo.get("diverged")
-    # (g) SDP times
-    hi = sdp_task_info(cols["HCC w/"].info) if "HCC w/" in cols else []
     sdp_times = ", ".join(
         f"{d['name']}: {num(d['wall_time'])} s (back-end setup {num(d['setup_time'])} s, in the solver "
         f"{num(d['solve_time'])} s{' incl. setup' if d['solve_includes_setup'] else ''}, {num(d['iterations'])} "
         "iterations)"
-        for d in hi
+        for d in (sdp_task_info(hcc.info) if hcc else [])
     )
-    fields: dict[str, Any] = {
-        "task": st.name,
-        "horizon": st.horizon,
-        "paper_source": PAPER_SOURCE,
-        "samples": num(data.samples),
-        "seed": num(data.seed),
-        "ellipse": f"{ELLIPSE_LEVEL:.0%}",
-        "torque_limit": "none" if sc.torque_limit is None else _mat(sc.torque_limit),
-        "dt": st.dt,
-        "per_step_var": _mat(np.diag(st.W) * st.dt),
-        "per_step_loader": pe.get("loader", MISSING),
+    load = _load(data)
+    fields = {
+        "dt": st.dt, "per_step_var": _mat(np.diag(st.W) * st.dt), "per_step_loader": pe.get("loader", MISSING),
         "per_step_hcc": per_step_hcc,
-        "kp": num(st.kp),
-        "kd": num(st.kd),
-        "damping": str(tuple(float(x) for x in st.damping)),
-        "posture_damping": num(st.posture_damping),
-        "cost1": num(c1.ours if c1 else None),
-        "cost2": num(c2.ours if c2 else None),
-        "abs_cost": abs_cost,
-        "l2o1": num(mo.get(f"{tn[0]}.l2_goal")),
-        "l2o2": num(mo.get(f"{tn[-1]}.l2_goal")),
-        "l2h1": num(mh.get(f"{tn[0]}.l2_goal")),
-        "l2h2": num(mh.get(f"{tn[-1]}.l2_goal")),
-        "hvo": num(ho),
-        "hvh": num(hh),
-        "hv_sentence": hv_sentence,
-        "linear_vs_mc": lin_parts,
-        "sigma_q": num(math.sqrt(st.q_cov[0, 0])),
-        "osc_var1": _mat(v1),
-        "osc_var2": _mat(v2),
-        "osc_mean_x": num(mo.get(f"{tn[0]}.mean_{axis_names(st.tasks[0].map)[0]}")),
+        "kp": given(st.kp), "kd": given(st.kd), "damping": str(tuple(float(x) for x in st.damping)),
+        "posture_damping": given(st.posture_damping),
+        "cost1": num(c1.ours if c1 else None), "cost2": num(c2.ours if c2 else None), "abs_cost": abs_cost,
+        "l2o1": num(mo.get(f"{tn[0]}.l2_goal")), "l2o2": num(mo.get(f"{tn[-1]}.l2_goal")),
+        "l2h1": num(mh.get(f"{tn[0]}.l2_goal")), "l2h2": num(mh.get(f"{tn[-1]}.l2_goal")),
+        "hvo": num(ho), "hvh": num(hh), "hv_sentence": hv_sentence,
+        "linear_vs_mc": lin, "sigma_q": num(math.sqrt(st.q_cov[0, 0])),
+        "osc_var1": _mat([mo.get(f"{tn[0]}.var_{a}") for a in ax1]),
+        "osc_var2": _mat([mo.get(f"{tn[-1]}.var_{a}") for a in ax2]),
+        "osc_mean_x": num(mo.get(f"{tn[0]}.mean_{ax1[0]}")),
         "osc_diverged": OSC_DIVERGED.substitute(n=int(div)) if div else "",
-        "solver": data.solver,
-        "sdp_times": sdp_times or MISSING,
-        "paper_sdp_times": PAPER_SDP_TIMES,
+        "solver": data.solver, "sdp_times": sdp_times or MISSING, "paper_sdp_times": PAPER_SDP_TIMES,
         "load": LOAD.substitute(load=num(load)) if load is not None else "",
-        "substeps": st.substeps,
-        "n_joints": sc.robot.n,
-        **cal_fields,
+        "substeps": st.substeps, "n_joints": sc.robot.n,
+    }  # fmt: skip
+    floor_header = ["reading", "task", "noise floor (diag)", "Σ^d (diag)", "λ_min(Σ^d − floor)"]
+    return fields, {
+        "floor_table": [Block("table", floor_header, floor_rows)] if floor_rows else [],
+        "reference_table": [Block("table", ["task", "our μ^d_N (OSC w/o)", "paper's μ_N", "difference"], ref_rows)],
     }
-    fail_items = [
+
+
+def failure_blocks(data: PaperData) -> list[Block]:
+    """Section 7: every failed cell with its status and message, and columns without a cell."""
+    items = [
         f"`{c.cell['label']}` on `{c.spec.task}` ({c.spec.name}, back-end `{c.cell.get('solver') or MISSING}`): status "
         f"`{c.cell['status']}` after {num(c.cell.get('prepare_time'))} s — {c.cell.get('error') or 'no message'}"
         for c in data.failed
     ]
-    missing = [s.name for s in COLUMN_SPECS if s.name not in cols and all(c.spec is not s for c in data.failed)]
+    failed = {c.spec.name for c in data.failed}
+    missing = [s.name for s in COLUMN_SPECS if s.name not in data.columns and s.name not in failed]
     if missing:
-        fail_items.append("columns without a cell in the store: " + ", ".join(missing))
-    blocks: dict[str, list[Block]] = {
-        "labelled": [Block("note", NOT_FULL.substitute(what="; ".join(labelled)))] if labelled else [],
-        "run_table": [Block("table", ["", ""], run_table)],
-        "banners": banners,
-        "cells_table": [
-            Block(
-                "table",
-                ["quantity", "column", "ours", "95 % CI", "CI method", "paper", "ours/paper", "note"],
-                [cell_row(c) for c in cells],
-            )
-        ],  # fmt: skip
-        "compact_table": [compact_table(cells)],
-        "sdp_table": sdp,
-        "sdp_dagger": [
-            Block(
-                "p",
-                "† setup + solve exceeds the task's wall time: this back-end's reported solve time includes its "
-                "setup (Clarabel's own `solve_time` always does; the mark is set where the sum visibly exceeds the "
-                "wall time), so the solve phase alone is about solve − setup.",
-            )
-        ]
-        if dagger
-        else [],  # fmt: skip
-        **beyond,
-        "fig1": [Block("img", fig1.name, "Fig. 1")],
-        "fig2": [Block("img", fig2.name, "Fig. 2")],
-        "floor_table": [
-            Block("table", ["reading", "task", "noise floor (diag)", "Σ^d (diag)", "λ_min(Σ^d − floor)"], floor_rows)
-        ]
-        if floor_rows
-        else [],  # fmt: skip
-        "reference_table": [Block("table", ["task", "our μ^d_N (OSC w/o)", "paper's μ_N", "difference"], ref_rows)],
-        "calibration": cal_blocks,
-        "failures": [Block("ul", fail_items)] if fail_items else [Block("p", "None: every cell of the suite is ok.")],
-        "provenance": provenance_blocks(env),
-    }
-    payload = {
+        items.append("columns without a cell in the store: " + ", ".join(missing))
+    return [Block("ul", items)] if items else [Block("p", "None: every cell of the suite is ok.")]
+
+
+def table1_payload(data: PaperData, cells: Sequence[Cell], ps: Mapping[str, Any] | None) -> dict[str, Any]:
+    """The content of ``table1.json``: every cell, linear vs Monte-Carlo, the calibration, E12, the failures."""
+    st, cols = data.scenario.stack, data.columns
+    cal = data.scenarios.get(CALIBRATED_TASK)
+    return {
         "source": PAPER_SOURCE,
         "samples": data.samples,
         "seed": data.seed,
@@ -1280,23 +1233,64 @@ def build_paper_report(
             "task": CALIBRATED_TASK,
             "tolerance_m": CALIBRATION_TOL,
             "paper_osc_wo": list(PAPER_OSC_WO),
-            "gains": (
-                {
-                    "kp": data.scenarios[CALIBRATED_TASK].stack.kp,
-                    "kd": data.scenarios[CALIBRATED_TASK].stack.kd,
-                    "damping": list(data.scenarios[CALIBRATED_TASK].stack.damping),
-                }
-                if CALIBRATED_TASK in data.scenarios
-                else None
-            ),
-        },  # fmt: skip
+            "gains": None if cal is None else {"kp": cal.stack.kp, "kd": cal.stack.kd, "damping": cal.stack.damping},
+        },
         "per_step": ps,
         "failed": [
             {"label": c.cell["label"], "task": c.spec.task, "status": c.cell["status"], "message": c.cell.get("error")}
             for c in data.failed
-        ],  # fmt: skip
+        ],
     }
-    return from_template(load_template(TEMPLATE), fields, blocks), payload
+
+
+def build_paper_report(
+    data: PaperData, out: Path, *, command: str = "", state: provenance.GitState | None = None, per_step: bool = True
+) -> tuple[list[Block], dict[str, Any]]:
+    """The report's blocks (template ``paper``) and the ``table1.json`` payload; writes the two figures into ``out``.
+
+    Args:
+        data: :func:`load_paper_data` of the store.
+        out: Output directory (figures are written here).
+        command: The render command line, for the provenance table.
+        state: Git state of the rendering checkout (None: read here).
+        per_step: Compute the E12 per-step check (one ``hcc`` attempt on the per-step stack, about a second).
+    """
+    from hccbench.report_sections import provenance_blocks
+
+    sc, cols = data.scenario, data.columns
+    state = state if state is not None else provenance.git_state()
+    cells = table_cells(sc.stack, cols)
+    ps = per_step_reading(sc.stack, data.solver or "clarabel") if per_step else None
+    sdp, dagger = sdp_blocks(data)
+    cal_blocks, cal_fields = calibration_blocks(data, cells)
+    disc_fields, disc_blocks = discussion(data, cells, ps)
+    fields: dict[str, Any] = {
+        "task": sc.stack.name,
+        "horizon": sc.stack.horizon,
+        "paper_source": PAPER_SOURCE,
+        "samples": num(data.samples),
+        "seed": num(data.seed),
+        "ellipse": f"{ELLIPSE_LEVEL:.0%}",
+        "torque_limit": "none" if sc.torque_limit is None else _mat(sc.torque_limit),
+        **disc_fields,
+        **cal_fields,
+    }
+    cell_header = ["quantity", "column", "ours", "95 % CI", "CI method", "paper", "ours/paper", "note"]
+    blocks: dict[str, list[Block]] = {
+        **run_blocks(data, state, command),
+        "cells_table": [Block("table", cell_header, [cell_row(c) for c in cells])],
+        "compact_table": [compact_table(cells)],
+        "sdp_table": sdp,
+        "sdp_dagger": [Block("p", SDP_DAGGER)] if dagger else [],
+        **beyond_blocks(data),
+        "fig1": [Block("img", figure_tasks(out / "fig1_tasks.png", sc, cols).name, "Fig. 1")],
+        "fig2": [Block("img", figure_terminal(out / "fig2_terminal.png", sc, cols).name, "Fig. 2")],
+        **disc_blocks,
+        "calibration": cal_blocks,
+        "failures": failure_blocks(data),
+        "provenance": provenance_blocks(data.run.get("environment") or {}),
+    }
+    return from_template(load_template(TEMPLATE), fields, blocks), table1_payload(data, cells, ps)
 
 
 def write_paper_report(
