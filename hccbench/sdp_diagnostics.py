@@ -13,7 +13,8 @@ reader of those schemas (switching to the typed report changes this function onl
 Fields (units): times in s; ``eq_residual`` = ``max |A x − b|`` of the equality rows; ``psd_min_eig`` = the
 smallest eigenvalue over the LMI blocks of the returned point (≥ 0 up to the back-end's feasibility
 tolerance); ``soc_min`` / ``nonneg_min`` = the smallest second-order-cone / non-negativity margin;
-``dual_gap`` = the relative duality gap that certifies the cost (Riccati dual method). ``objective`` is None
+``dual_gap`` = the relative duality gap that certifies the cost (Riccati dual method; for ``hcc-sf`` its ``gap``,
+the accepted point's exact cost against the Riccati dual's lower bound, docs/method.md §11). ``objective`` is None
 unless the level's status is ok: a cost is never shown for a failed or inaccurate solve.
 """
 
@@ -117,7 +118,7 @@ def _typed_level(lv: LevelReport) -> LevelDiagnostics:
         psd_min_eig=_num(c.get("psd_min_eig")),
         soc_min=_num(c.get("soc_min")),
         nonneg_min=_num(c.get("nonneg_min")),
-        dual_gap=_num(c.get("dual_gap")),
+        dual_gap=_num(c.get("dual_gap", c.get("gap"))),
         accepted=_bool(k.get("accepted")),
         constraints_met=_bool(k.get("constraints_met")),
         message=lv.message,

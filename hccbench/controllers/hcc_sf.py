@@ -67,6 +67,9 @@ class HCCSFSettings:
     max_backoff: int = option(2, "re-solves when the exact check fails", kind="int",
                               check=lambda v: v >= 0, what="an integer >= 0")  # fmt: skip
     scaling: str = option("lqr", "scaling of the SDP covariance variables", kind="str", choices=("lqr", "none"))
+    max_gap: float = option(1e-3, "largest certified relative optimality gap of an accepted level (Riccati dual "
+                            "lower bound; above it: suboptimal)", kind="float", check=positive,
+                            what="a positive number")  # fmt: skip
     chance_margin: float | None = chance_margin_option()
     objective_scale: float | None = option(None, "objective divisor (None: automatic)", kind="float",
                                            check=positive, what="a positive number")  # fmt: skip
@@ -111,6 +114,6 @@ class HCCStateFeedback(PerStageController):
             return self.failure("numerical_error", f"hcc-sf: {type(exc).__name__}: {exc}".splitlines()[0], hierarchy)
         options = {"chance": cfg.chance, "preserve": cfg.preserve, "margin": cfg.margin,
                    "chance_margin": cfg.chance_margin, "generation": opts.generation,
-                   "recover_rtol": opts.recover_rtol}  # fmt: skip
+                   "recover_rtol": opts.recover_rtol, "max_gap": opts.max_gap}  # fmt: skip
         report = stack_report(res, self.formulation, solver.spec, options)
         return self.policy(scenario, problem, res, report)

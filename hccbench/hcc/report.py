@@ -45,7 +45,7 @@ class LevelReport:
         name: Level (task) name.
         index: Priority index (0-based).
         status: ``"ok"`` (solved and accepted) or a failure status (``infeasible``, ``inaccurate``,
-            ``numerical_error``, ``time_limit``, ...).
+            ``suboptimal`` (feasible, outside the certified gap), ``numerical_error``, ``time_limit``, ...).
         solver_status: The back-end's (or the dual method's) own verdict, e.g. ``optimal`` or ``inaccurate``.
         objective: The level's optimal cost ``J_i`` (S-9) at the returned policy; None unless ``status == "ok"``.
         message: One line on a failure or a note.
@@ -59,7 +59,9 @@ class LevelReport:
         wall_time: Seconds of the whole level.
         sizes: Problem sizes (variables, rows, cones; multipliers for the dual).
         certificates: Numbers that certify the optimum: ``dual_value``, ``dual_gap`` (dual method),
-            ``relaxation_gap_max`` (per-stage SDP), the independent cone check (``eq_residual``, ``psd_min_eig``, ...).
+            ``relaxation_gap_max`` (per-stage SDP), ``dual_bound`` and ``gap`` (per-stage SDP: the Riccati dual's lower
+            bound ``L`` of the level's optimum and ``(J − L)/|J|`` of the accepted point, with its ``max_gap``), the
+            independent cone check (``eq_residual``, ``psd_min_eig``, ...).
         checks: The exact linear-model evaluation of the returned policy: ``exact_cost``, ``max_violation``,
             ``constraints_met``, per-level margins (``constraints_exact``), torque statistics, ...
         details: Formulation-specific diagnostics (generation rounds, back-end attempts, back-off tries, imposed

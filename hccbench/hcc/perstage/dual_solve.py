@@ -19,20 +19,18 @@ from hccbench import conic
 from hccbench.hcc.bounds import level_bounds
 from hccbench.hcc.floors import floor_violation
 from hccbench.hcc.model import Problem
-from hccbench.hcc.perstage.assembly import cost_mats, outputs
+from hccbench.hcc.perstage.assembly import outputs
+from hccbench.hcc.perstage.certify import level_dual
 from hccbench.hcc.perstage.dual import (
     DUAL,
     INFEASIBLE_RATIO,
     Bound,
     DualProblem,
-    row_bounds,
-    task_bounds,
-    torque_bounds,
 )
 from hccbench.hcc.perstage.lbfgs import lbfgs
 from hccbench.hcc.perstage.mean import FixedMeans, fixed_means, row_check, solve_mean
 from hccbench.hcc.perstage.options import SDPOptions
-from hccbench.hcc.perstage.recovery import check_constraints, evaluate_policy, violation
+from hccbench.hcc.perstage.recovery import check_constraints, check_imposed, evaluate_policy, violation
 from hccbench.hcc.perstage.results import TaskResult
 from hccbench.hcc.perstage.sdp import solve_task as solve_sdp_level
 from hccbench.hcc.perstage.system import TaskSystem
@@ -264,14 +262,8 @@ def solve_task(
     if msg:
         info0 = {"name": task.name, "hierarchy": sys.hierarchy, "method": DUAL, "time": time.perf_counter() - t0}
         return TaskResult(task.name, conic.INFEASIBLE, msg, sys=sys, info=info0)
-    lim, inputs = problem.torque, None
-    if lim is not None and means.torque is not None:
-        inputs = torque_bounds(problem, i, sys, lim, means.torque, means.kappa)
-    Q, R = cost_mats(problem, sys, i)
-    bounds = task_bounds(problem, i, sys)
-    if problem.rows and means.state is not None:
-        bounds += row_bounds(problem.rows, i, sys, means.state, means.kappa)
-    prob = DualProblem(sys, Q, R, bounds, inputs)
+    prob = level_dual(problem, i, sys, means)
+    bounds, inputs = prob.bounds, prob.inputs
     build_time = time.perf_counter() - t0
     ts = time.perf_counter()
     dsol = solve_dual(prob, dopts, None if warm is None else prob.warm_factor(warm, dopts.init))
@@ -337,9 +329,10 @@ def _judge(
     v_own = [ubar[t] - K[t] @ m_i[t] for t in range(N)]
     loop, m, Sig, cov_cost, exact_mean = evaluate_policy(problem, i, sys, K, v_own)
     chk = check_constraints(problem, ks, sys.dx_cov(Sig), dopts.accept_tol)
+    imp = check_imposed(problem, i, sys.dx_cov(Sig), dopts.accept_tol)  # own bounds at the margins (§3.5)
     t_mu = None if problem.torque is None else np.einsum("tja,ta->tj", loop.H, m[:N]) + loop.v
     rv, row_info = row_check(problem, sys, means, loop.H, Sig, t_mu, sys.dx_mean(m))  # levels 1..i, exact
-    viol = max(violation(chk), rv)
+    viol = max(violation(chk), violation(imp), rv)
     info.update(row_info)
     SG = outputs(problem, sys, i)[N, : task.n_pos]
     info.update(
@@ -354,6 +347,7 @@ def _judge(
             "mean_status": mstat,
             "terminal_eig": np.linalg.eigvalsh(task.sigma_d - SG @ Sig[N] @ SG.T).tolist(),
             "constraints_exact": chk,
+            "constraints_imposed": imp,
             "max_violation": viol,
             "chance_stages": {
                 problem.levels[k].name: sorted(

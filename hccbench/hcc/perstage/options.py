@@ -24,6 +24,14 @@ class SDPOptions:
             back-off increased by twice the violation).
         scaling: Diagonal scaling of the SDP covariance variables: ``"lqr"`` or ``"none"``
             (:func:`hccbench.hcc.perstage.assembly.scalings`).
+        max_gap: Largest certified relative optimality gap ``(J − L)/|J|`` of an accepted point (``L`` the Riccati
+            dual's lower bound, :func:`hccbench.hcc.perstage.certify.certify`); a point above it is reported
+            ``suboptimal``. 1e-3: the SDP back-end's own tolerances (1e-8 relative gap and residuals at the default
+            accuracy) put an optimum far inside it, while a non-optimal point is judged by the exact checks once
+            its cone residuals are within ``LOOSE`` = 1e-3 (:mod:`hccbench.hcc.perstage.sdp`), whose first-order
+            effect on the cost is of that size. A back-off ``δ`` of the bounds costs about ``δ Σ tr Λ / J``
+            (relative); beyond ``max_gap`` the backed-off point is reported ``suboptimal`` too. Measured (DIPC,
+            N = 20, goals [4.0, 0.5], cart 5.0): a point 6.4 % above the optimum had passed every other check.
     """
 
     generation: bool = False
@@ -34,3 +42,4 @@ class SDPOptions:
     backoff: float = 0.0
     max_backoff: int = 2
     scaling: str = "lqr"
+    max_gap: float = 1e-3

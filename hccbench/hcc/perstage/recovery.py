@@ -15,6 +15,7 @@ from typing import Any
 import numpy as np
 
 from hccbench.conic import smat
+from hccbench.hcc.bounds import level_bounds
 from hccbench.hcc.model import Problem
 from hccbench.hcc.perstage.assembly import TaskSDP, cost_mats
 from hccbench.hcc.perstage.system import ClosedLoop, TaskSystem, close_loop
@@ -222,6 +223,42 @@ def check_constraints(problem: Problem, ks: list[int], Sigma: np.ndarray, accept
             ok = ok and d["chance_ratio"] <= 1.0 + accept_tol
         d["ok"] = bool(ok)
         out[lv.name] = d
+    return out
+
+
+def check_imposed(problem: Problem, i: int, Sigma: np.ndarray, accept_tol: float) -> dict[str, Any]:
+    """Margins of every bound level ``i`` imposed on itself and on the levels it preserves (docs/method.md 3.5).
+
+    The bounds are those of :func:`hccbench.hcc.bounds.level_bounds` (no back-off): the level's *own* terminal
+    bound ``terminal_factor · Σ^d_i`` and chance bound ``chance_factor · c_i``, the preserved higher levels at
+    ``Σ^d_k`` and ``c_k``. :func:`check_constraints` checks the real bounds only, which the own bounds are inside
+    of (factors ≤ 1): a point can meet ``Σ^d_i`` and still break ``0.95 Σ^d_i``, the room the lower levels were
+    promised. Same result layout as :func:`check_constraints` (ratios relative to the imposed bound, so
+    ``violation()`` reads both), plus the factors applied.
+
+    Args:
+        problem: The problem.
+        i: The level whose imposed bounds are checked (0-based).
+        Sigma: (N+1, 2n, 2n) covariances of ``δx``.
+        accept_tol: Relative tolerance of ``ok``.
+    """
+    out: dict[str, Any] = {}
+    for b in level_bounds(problem, i):
+        lv = problem.levels[b.level]
+        d = out.setdefault(lv.name, {"terminal_ratio": -np.inf})
+        S = Sigma[b.stage]
+        if b.kind == "terminal":
+            SN = b.rows @ lv.G[b.stage] @ S @ lv.G[b.stage].T @ b.rows.T
+            Li = np.linalg.inv(np.linalg.cholesky(np.atleast_2d(b.bound)))
+            d["terminal_ratio"] = float(np.linalg.eigvalsh(Li @ SN @ Li.T)[-1])
+            d["terminal_factor"] = b.factor
+            continue
+        ratio = stage_value(b.rows, lv.G[b.stage], S, b.form) / float(b.bound)
+        if ratio > d.get("chance_ratio", -np.inf):
+            d["chance_ratio"], d["chance_worst_stage"] = float(ratio), int(b.stage)
+        d["chance_factor"] = b.factor
+    for d in out.values():
+        d["ok"] = bool(max(d["terminal_ratio"], d.get("chance_ratio", -np.inf)) <= 1.0 + accept_tol)
     return out
 
 

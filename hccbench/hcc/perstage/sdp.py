@@ -21,12 +21,14 @@ from hccbench.hcc.bounds import level_bounds
 from hccbench.hcc.floors import floor_violation
 from hccbench.hcc.model import Problem
 from hccbench.hcc.perstage.assembly import TaskSDP, assemble_task, outputs
+from hccbench.hcc.perstage.certify import SUBOPTIMAL, certify, level_dual
 from hccbench.hcc.perstage.mean import FixedMeans, fixed_means, row_check, solve_mean
 from hccbench.hcc.perstage.options import SDPOptions
 from hccbench.hcc.perstage.recovery import (
     CovSolution,
     chance_violations,
     check_constraints,
+    check_imposed,
     cost_gap,
     evaluate_policy,
     read_solution,
@@ -185,9 +187,11 @@ def _solve_backed_off(
             tries.append({"accuracy": accuracy, "backoff": backoff, "status": res.status})
             break
         loop0, _, Sig0, _, _ = evaluate_policy(problem, i, sys, sol.K, zeros)
-        chk = check_constraints(problem, ks, sys.dx_cov(Sig0), opts.accept_tol)
+        S0dx = sys.dx_cov(Sig0)
+        chk = check_constraints(problem, ks, S0dx, opts.accept_tol)
+        imp = check_imposed(problem, i, S0dx, opts.accept_tol)
         rv, _ = row_check(problem, sys, means, loop0.H, Sig0, report=False)
-        viol = max(violation(chk), rv)
+        viol = max(violation(chk), violation(imp), rv)
         tries.append({"accuracy": accuracy, "backoff": backoff, "status": res.status, "violation": viol})
         if viol <= opts.accept_tol or viol > 1e-2 or len(tries) > opts.max_backoff:
             break
@@ -232,9 +236,10 @@ def _judge(
     v_own = [ubar[t] - sol.K[t] @ m_i[t] for t in range(N)]
     loop, m, Sig, cov_cost, exact_mean = evaluate_policy(problem, i, sys, sol.K, v_own)
     chk = check_constraints(problem, problem.constrained(i), sys.dx_cov(Sig), opts.accept_tol)
+    imp = check_imposed(problem, i, sys.dx_cov(Sig), opts.accept_tol)  # own bounds at the margins (§3.5)
     t_mu = None if problem.torque is None else np.einsum("tja,ta->tj", loop.H, m[:N]) + loop.v
     rv, row_info = row_check(problem, sys, means, loop.H, Sig, t_mu, sys.dx_mean(m))  # levels 1..i, exact
-    viol = max(violation(chk), rv)
+    viol = max(violation(chk), violation(imp), rv)
     assert res.x is not None
     sdp_obj = float(sdp.problem.objective(res.x)) * sdp.scale
     SG = outputs(problem, sys, i)[N, : task.n_pos]
@@ -259,6 +264,7 @@ def _judge(
             "terminal_eig": np.linalg.eigvalsh(task.sigma_d - SG @ Sig[N] @ SG.T).tolist(),
             "terminal_eig_sdp": np.linalg.eigvalsh(task.sigma_d - SG @ sol.Sigma[N] @ SG.T).tolist(),
             "constraints_exact": chk,
+            "constraints_imposed": imp,
             "constraints_sdp": check_constraints(problem, [i], sys.dx_cov(sol.Sigma), opts.accept_tol),
             "max_violation": viol,
             "chance_stages": {problem.levels[k].name: list(v) for k, v in sdp.chance.items()},
@@ -270,6 +276,12 @@ def _judge(
     info.update(row_info)
     exact_ok = viol <= opts.accept_tol
     info["constraints_met"] = bool(exact_ok)
+    cert = None
+    if exact_ok and mstat == "ok":  # a feasible point: certify its cost by the Riccati dual's lower bound
+        cert = certify(level_dual(problem, i, sys, means), cov_cost + exact_mean, mean_cost, opts.max_gap)
+        info.update(cert.as_dict())
+        info["max_gap"] = opts.max_gap
+        info["time"] = time.perf_counter() - t0
     result = TaskResult(task.name, "ok", "", list(sol.K), v_own, sys, loop, sol, Sig, m, info)
     if mstat != "ok":
         result.status, result.message = (
@@ -286,7 +298,13 @@ def _judge(
         result.status = conic.INACCURATE
         result.message = (
             f"task '{task.name}': the recovered gains violate a constraint by {viol:.2g} (relative) on the "
-            "linear model (see constraints_exact)"
+            "linear model (see constraints_exact, constraints_imposed)"
+        )
+    if result.status == "ok" and cert is not None and not cert.gap <= opts.max_gap:
+        result.status = SUBOPTIMAL
+        result.message = (
+            f"task '{task.name}': the exact cost is {cert.gap:.3g} (relative) above the Riccati dual's lower bound "
+            f"of the optimum (max_gap {opts.max_gap:g})"
         )
     info["accepted"] = result.status == "ok"
     return result
