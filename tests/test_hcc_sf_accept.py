@@ -16,6 +16,7 @@ import pytest
 
 from hccbench.conic import make_solver
 from hccbench.controllers.hcc_sf import HCCStateFeedback
+from hccbench.errors import UsageError
 from hccbench.hcc import build
 from hccbench.hcc.perstage import dual_solve, sdp
 from hccbench.hcc.perstage.certify import AIM, SUBOPTIMAL, certify, level_dual
@@ -180,3 +181,12 @@ def test_ur5_reach_n10_no_level_ok_with_broken_bounds():
             assert lv.objective is None
     for diag in level_diagnostics(rep.to_json()):
         assert (diag.objective is not None) == (diag.status == "ok")
+
+
+def test_max_gap_setting_is_validated_and_reaches_the_level_solver():
+    """A bad max_gap is a one-line UsageError naming it; a given one is what the levels are judged with."""
+    with pytest.raises(UsageError, match="max_gap.*-1"):
+        HCCStateFeedback(max_gap=-1)
+    ctrl = HCCStateFeedback(max_gap=0.5)
+    assert ctrl.config.sdp_options().max_gap == 0.5
+    assert SDPOptions().max_gap == HCCStateFeedback().config.max_gap == 1e-3

@@ -3,8 +3,11 @@
 :func:`solve_task` assembles the level's SDP (:mod:`hccbench.hcc.perstage.assembly`), solves it on an SDP back-end,
 reads the gains back (:mod:`hccbench.hcc.perstage.recovery`), adds the closed-form mean part
 (:mod:`hccbench.hcc.perstage.mean`), and accepts the level only after the exact propagation of its recovered gains
-meets every bound it imposed (within ``accept_tol``); a violation of solver-tolerance size triggers a re-solve at
-high accuracy, then with the bounds backed off (:func:`_solve_backed_off`), and judges the result (:func:`_judge`).
+meets every bound it imposed (within ``accept_tol``: its own bounds at the margins, the preserved ones as they are,
+:func:`~hccbench.hcc.perstage.recovery.check_imposed`) and its exact cost is within ``max_gap`` of the Riccati dual's
+lower bound of the level's optimum (:func:`hccbench.hcc.perstage.certify.certify`, docs/method.md §11); a violation
+of solver-tolerance size triggers a re-solve at high accuracy, then with the bounds backed off
+(:func:`_solve_backed_off`), and judges the result (:func:`_judge`).
 """
 
 from __future__ import annotations
@@ -227,9 +230,13 @@ def _judge(
 ) -> TaskResult:
     """The level's result: the recovered gains with the mean part, evaluated exactly and judged.
 
-    ``ok`` when every bound holds on the exact closed loop (within ``accept_tol``), also for a non-optimal solver
-    status (then noted); ``inaccurate`` (or the solver's status) when a bound is broken; ``infeasible`` when the
-    terminal mean targets are not reachable.
+    ``ok`` when every bound the level imposed holds on the exact closed loop (within ``accept_tol``; the real
+    bounds ``Σ^d``, ``c`` in ``constraints_exact``, the imposed ones, own at ``terminal_factor · Σ^d`` and
+    ``chance_factor · c``, in ``constraints_imposed``) and the exact cost ``J`` is certified within ``max_gap`` of
+    the optimum: ``(J − L)/|J| ≤ max_gap`` with ``L ≤ J*`` the Riccati dual's lower bound (``dual_bound``, ``gap``;
+    :func:`hccbench.hcc.perstage.certify.certify`), also for a non-optimal solver status (then noted);
+    ``inaccurate`` (or the solver's status) when a bound is broken; ``suboptimal`` when the bounds hold but the
+    gap is above ``max_gap``; ``infeasible`` when the terminal mean targets are not reachable.
     """
     N, task = problem.N, problem.levels[i]
     ubar, m_i, mean_cost, mstat = solve_mean(problem, i, sys)
