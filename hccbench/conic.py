@@ -217,7 +217,8 @@ class Verification:
         soc_min: Smallest ``s_0 − ‖s_{1:}‖`` over SOC cones.
         psd_min_eig: Smallest eigenvalue over all PSD cones (per cone in ``psd_min_eigs``).
         psd_min_eigs: Smallest eigenvalue of each PSD cone, in order.
-        objective: Objective recomputed from the data.
+        objective: Objective ``cᵀx + offset`` recomputed from the data, in the problem's units (the HCC formulations
+            divide their costs by ``objective_scale`` / ``cost_scale``: multiply by it for cost units).
     """
 
     eq_residual: float
@@ -238,7 +239,9 @@ class Verification:
             "nonneg_min": self.nonneg_min,
             "soc_min": self.soc_min,
             "psd_min_eig": self.psd_min_eig,
-            "objective_check": self.objective,
+            # c'x + offset recomputed at x, in the problem's own (scaled) units: a primal value, not a bound. Not
+            # "objective_check": the history formulation's checks use that name for the exact cost J (cost units)
+            "objective_scaled": self.objective,
         }
 
 
