@@ -32,8 +32,12 @@ from hccbench.taskfile import resolve_task
 
 OPTS = SDPOptions()
 # hcc-fast's point meets the bounds to feas_tol = 1e-9 (DualOptions, relative in bound units): weak duality puts
-# every lower bound below its cost up to about 1e-9 x Σ tr Λ / J; 1e-6 is that with three decades of room
+# every lower bound below its cost up to about 1e-9 x Σ tr Λ / J (Σ tr Λ / J ≤ 19.3 measured on the DIPC variant
+# below): 1e-6 leaves more than a decade of room
 FEAS_SLACK = 1e-6
+# certify's "converged" stop takes the LQR loop at Λ as feasible at 1e-6: L is then within AIM·max_gap of J* up to
+# 1e-6 x Σ tr Λ / J ≈ 2e-5 (same measurement)
+CONVERGED_SLACK = 5e-5
 
 
 @pytest.fixture(scope="module")
@@ -123,7 +127,7 @@ def test_certificate_closed_form_on_an_unconstrained_level():
     off = certify(level_dual(problem, 0, sys, means), Jstar * (1 + delta), 0.0, max_gap, aim=aim)
     assert off.dual_bound <= Jstar * (1 + 1e-9)
     assert delta / (1 + delta) - 1e-9 <= off.gap <= delta / (1 + delta) + aim * max_gap
-    assert off.stop == "converged"
+    assert off.stop == "converged"  # the LQR loop at Λ → 0 is feasible and closes the bracket [L, J_Λ]
 
 
 def dipc_variant(N):
@@ -155,7 +159,7 @@ def test_dipc_variant_task2_is_within_its_gap_of_the_dual_optimum_or_not_ok(N):
         assert r.info["dual_bound"] <= Jfast + FEAS_SLACK * abs(Jfast)
         assert r.info["gap"] >= (J - Jfast) / abs(J) - FEAS_SLACK
         if r.info["gap_stop"] in ("certified", "converged"):
-            assert r.info["gap"] <= (J - gfast) / abs(J) + AIM * OPTS.max_gap + FEAS_SLACK
+            assert r.info["gap"] <= (J - gfast) / abs(J) + AIM * OPTS.max_gap + CONVERGED_SLACK
         if r.status == "ok":
             assert (J - Jfast) / abs(J) <= OPTS.max_gap
         else:

@@ -7,7 +7,9 @@ in priority order and returns the state-feedback policy
 
 (vectorised over the Monte-Carlo batch), the linear-model predictions of every task state and its report
 (:class:`hccbench.hcc.report.SolveReport`: per level sizes, times, statuses, objective and exact cost,
-relaxation gap, recursion slack, the constraint margins of the exact propagation).
+relaxation gap, recursion slack, the constraint margins of the exact propagation against the real and the imposed
+bounds, and the certified optimality gap ``gap`` against the Riccati dual's lower bound ``dual_bound``; a level
+above ``max_gap`` is ``suboptimal``, docs/method.md §11).
 
 Hierarchy definitions (``[hcc] hierarchy``, overridable by the setting ``hierarchy``):
 
