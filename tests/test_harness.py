@@ -294,7 +294,10 @@ def test_kill_9_and_resume_runs_only_the_missing_cells(tmp_path):
 
 def test_ctrl_c_keeps_completed_cells_stops_workers_and_exits_130(tmp_path):
     out = tmp_path / "c"
-    argv = [sys.executable, "-m", "hccbench.cli", "run", *SWEEP, "--seeds", "0,1,2,3,4,5,6,7", "--out", str(out)]
+    # 40 seeds x 3 cells: far more than the 3 cells the test waits for, so that a starved test process on a loaded
+    # machine still interrupts the sweep before it ends (with 8 seeds a sweep finished first under load 16)
+    seeds = ",".join(str(s) for s in range(40))
+    argv = [sys.executable, "-m", "hccbench.cli", "run", *SWEEP, "--seeds", seeds, "--out", str(out)]
     proc = subprocess.Popen(argv, start_new_session=True, stderr=subprocess.PIPE, text=True)
     db = out / "results.sqlite"
     seen: set[int] = set()
@@ -318,7 +321,7 @@ def test_ctrl_c_keeps_completed_cells_stops_workers_and_exits_130(tmp_path):
     assert con.execute("SELECT status FROM runs").fetchall() == [("interrupted",)]
     statuses = [r[0] for r in con.execute("SELECT status FROM cells")]
     con.close()
-    assert 3 <= len(statuses) < 24 and set(statuses) == {"ok"}  # nothing half-written, nothing marked failed
+    assert 3 <= len(statuses) < 120 and set(statuses) == {"ok"}  # nothing half-written, nothing marked failed
     assert not _alive(seen)  # pool processes and worker children are gone
 
 
