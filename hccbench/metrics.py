@@ -43,6 +43,12 @@ key                      meaning                                                
 ``<t>.pred_promise``     ``λ_max(Σ^pred_{i,N}, Σ^d_i)`` (deterministic, the linear model's own)
 ``<t>.pred_mean_<a>``    predicted terminal mean (deterministic)
 ``<t>.pred_var_<a>``     predicted terminal variance (deterministic)
+``qlim.within``          with ``[limits] joint_limits``: list over ``τ = 1..N`` of lists over joints ``j``
+                         of ``P̂(q_lo,j ≤ q_{j,τ} ≤ q_hi,j)`` (URDF limits; every controller)
+``qlim.within_min``      its minimum over stages and joints                                        Clopper-P.
+``qlim.within_min_joint`` the joint of the minimum (first one on ties), ``qlim.within_min_stage`` its stage
+``qlim.eta``             the level ``η_q`` (``[limits] joint_eta``) it is compared with
+``qlim.ok``              ``qlim.within_min ≥ η_q`` (point estimate)
 ``hv_frac.<k>><i>``      ``(1/S') Σ_s 1[e_k^{(s)} > e_i^{(s)}]`` for each pair k < i (priority)    Clopper-P.
 ``hv_mean.<k>><i>``      ``1[E e_k > E e_i]`` (0/1; its uncertainty is that of ``hv_diff``)
 ``hv_diff.<k>><i>``      ``E(e_k − e_i)`` over runs (paired)                                       t
@@ -259,6 +265,21 @@ def chance_satisfaction(x: np.ndarray, eps: float) -> np.ndarray:
     return (np.sqrt((dev * dev).sum(axis=-1)) <= eps).mean(axis=0)
 
 
+def joint_limit_satisfaction(q: np.ndarray, lower: np.ndarray, upper: np.ndarray) -> np.ndarray:
+    """Per stage and joint, the fraction of runs inside the joint limits: ``P̂(q_lo,j ≤ q_{j,τ} ≤ q_hi,j)``.
+
+    Args:
+        q: (S', T, n) joint positions of the runs (rad or m).
+        lower: (n,) lower limits (−inf: none).
+        upper: (n,) upper limits (+inf: none).
+
+    Returns:
+        (T, n) fractions.
+    """
+    inside = (q >= np.asarray(lower)[None, None, :]) & (q <= np.asarray(upper)[None, None, :])
+    return inside.mean(axis=0)
+
+
 def covariance_excess_eigs(cov: np.ndarray, sigma_d: np.ndarray) -> np.ndarray:
     """Ascending eigenvalues of ``Σ̂_{i,N} − Σ^d_i`` (all ≤ 0 ⇔ the terminal bound holds)."""
     D = np.asarray(cov, dtype=float) - np.asarray(sigma_d, dtype=float)
@@ -433,6 +454,25 @@ def _chance_metrics(out: _Out, t: str, frac: np.ndarray | None, n: int, eta: flo
     out.put(f"{t}.chance_eps", float(eps))
 
 
+def _joint_limit_metrics(out: _Out, frac: np.ndarray | None, n: int, eta: float, level: float) -> None:
+    """``qlim.*`` from per-stage-and-joint fractions ``frac`` (stages 1..N, joints) over ``n`` runs (None: none)."""
+    if frac is not None and n and frac.size:
+        k, j = np.unravel_index(int(np.argmin(frac)), frac.shape)
+        fmin = float(frac[k, j])
+        out.put("qlim.within", [[float(v) for v in row] for row in frac])
+        out.put("qlim.within_min", fmin, _pair(clopper_pearson(int(round(fmin * n)), n, level)), CI_CP)
+        out.put("qlim.within_min_joint", int(j))
+        out.put("qlim.within_min_stage", int(k) + 1)
+        out.put("qlim.ok", bool(fmin >= eta))
+    else:
+        out.put("qlim.within", None)
+        out.put("qlim.within_min", None, None, CI_CP)
+        out.put("qlim.within_min_joint", None)
+        out.put("qlim.within_min_stage", None)
+        out.put("qlim.ok", None)
+    out.put("qlim.eta", float(eta))
+
+
 def _hierarchy_metrics(out: _Out, names: list[str], errors: list[np.ndarray] | None, level: float) -> None:
     """``hv_frac``, ``hv_mean`` and ``hv_diff`` for every priority pair k < i (None without runs or targets)."""
     for k in range(len(names)):
@@ -535,6 +575,12 @@ def run_metrics(
 
     # hierarchy violation for every priority pair k < i
     _hierarchy_metrics(out, [t.name for t in st.tasks], errors, level)
+
+    if getattr(st, "joint_limits", False):  # the stack's joint limits, realised by every controller
+        rob = scenario.robot
+        q = np.asarray(ro.X, dtype=float)[used][:, 1:, : rob.n]
+        frac = joint_limit_satisfaction(q, rob.q_lower, rob.q_upper) if Su else None
+        _joint_limit_metrics(out, frac, Su, float(st.joint_eta), level)
 
     out.put("ci_level", float(level))
     out.put("n_boot", int(n_boot))
@@ -722,6 +768,18 @@ def _pooled_chance(cells: Sequence[PoolCell], t: str) -> tuple[np.ndarray | None
     return np.sum([np.asarray(v, dtype=float) * k for v, k in lists], axis=0) / n, n
 
 
+def _pooled_joint_limits(cells: Sequence[PoolCell]) -> tuple[np.ndarray | None, int]:
+    """Per-stage-and-joint limit satisfaction pooled over seeds (weights ``S'_s``), and ``Σ_s S'_s``."""
+    lists = [(c.metrics.get("qlim.within"), int(c.metrics.get("used") or 0)) for c in cells]
+    if not lists or any(v is None or n == 0 for v, n in lists):
+        return None, 0
+    arrs = [np.asarray(v, dtype=float) for v, _ in lists]
+    if len({a.shape for a in arrs}) != 1:
+        return None, 0
+    n = sum(k for _, k in lists)
+    return np.sum([a * k for a, (_, k) in zip(arrs, lists, strict=True)], axis=0) / n, n
+
+
 def _promise_max(
     out: _Out,
     tasks: Sequence[PoolTask],
@@ -844,6 +902,9 @@ def pooled_metrics(
             pc = np.asarray(pc, dtype=float)[:ni, :ni]
             _promise_pred(out, t, p, 0.5 * (pc + pc.T), Cb, level)
     _hierarchy_metrics(out, [t.name for t in tasks], errors, level)
+    if "qlim.eta" in m0:
+        qf, nq = _pooled_joint_limits(cells)
+        _joint_limit_metrics(out, qf, nq, float(m0["qlim.eta"]), level)
     _promise_max(out, tasks, pos, None if one else Cbs, stream(label, "promise_max"), n_boot, level)
     out.put("ci_level", level)
     out.put("n_boot", n_boot)

@@ -84,6 +84,10 @@ RUN_KEYS: tuple[str, ...] = (
     "clip_mean",
     "clip_max",
     "qp_failures",
+    "qlim.within_min",
+    "qlim.within_min_joint",
+    "qlim.within_min_stage",
+    "qlim.ok",
 )
 HIDDEN_SUFFIXES = (".ci", ".ci_method", ".chance_eps", ".chance_eta", ".chance_min_stage")
 

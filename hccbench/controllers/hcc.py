@@ -21,6 +21,7 @@ from hccbench.hcc.history.lifting import HistoryModel, build_model
 from hccbench.hcc.history.stack import HCCSolution, HistoryOptions, solution_report, solve_stack
 from hccbench.hcc.model import Problem
 from hccbench.hcc.perstage.stack import predict_active_stages
+from hccbench.hcc.report import SolveReport
 from hccbench.policies import EXECUTIONS, HistoryPolicy
 from hccbench.settings import fraction, option, positive
 
@@ -103,7 +104,12 @@ class HCC(Controller):
         """Build the problem, solve the stack, and return the executable policy (or a failure status)."""
         solver = solver if solver is not None else make_solver("clarabel")
         execution = self.config.execution or scenario.stack.hcc.execution
-        model = build_model(build.problem(scenario, self._config(scenario)))
+        problem = build.problem(scenario, self._config(scenario))
+        if problem.rows:  # joint limits: the history formulation does not impose state rows (hcc.rows.refuse)
+            msg = (f"hcc: the history formulation does not impose the stack's {len(problem.rows)} joint-limit "
+                   "chance bounds; use a per-stage HCC (hcc-fast, hcc-sf, hcc-iter)")  # fmt: skip
+            return Policy(None, status="unsupported", message=msg, report=SolveReport(self.name, "unsupported", msg))
+        model = build_model(problem)
         sol = self._solve(model, scenario, solver)
         report = solution_report(sol, self.name, {"execution": execution})
         if not sol.ok:

@@ -20,12 +20,16 @@ from hccbench.hcc.chance import stack_specs
 from hccbench.hcc.config import HCCConfig
 from hccbench.hcc.model import Level, LinearModel, Problem
 from hccbench.hcc.nullspace import nullspace_basis
+from hccbench.hcc.rows import RowBound, joint_limit_rows
 from hccbench.hcc.torque import TorqueLimits
 from hccbench.sim import linearize, psd_factor
 
 if TYPE_CHECKING:
     from hccbench.robot import Robot, TaskMapSpec
     from hccbench.sim import Plant
+
+
+UNLIMITED = 1e10  # rad: a URDF joint limit at least this large is "none" (Pinocchio's ±DBL_MAX)
 
 
 class Scenario(Protocol):
@@ -188,6 +192,29 @@ def torque_limits(scenario: Scenario, u_ref: np.ndarray | None = None) -> Torque
     return TorqueLimits(u, np.asarray(ref, dtype=float).copy(), float(scenario.stack.torque_eta))
 
 
+def joint_limits(scenario: Scenario, X: np.ndarray, N: int) -> tuple[RowBound, ...]:
+    """The stack's joint position limits as chance bounds (R-1), or ``()`` without ``[limits] joint_limits``.
+
+    ``P(q_lo,j ≤ q_{j,τ} ≤ q_hi,j) ≥ η_q`` for every joint with a finite URDF limit (``robot.q_lower``,
+    ``robot.q_upper``) at every stage ``τ = 1..N`` (``δx_0`` is data), ``η_q = [limits] joint_eta``; the rows are
+    ``e_j`` on ``δx`` about the linearisation ``X`` (docs/method.md §11, :mod:`hccbench.hcc.rows`). The same
+    limits HQP enforces as hard bounds, so that both compete on equal terms (issue 12).
+
+    Args:
+        scenario: The scenario (its stack's ``joint_limits``/``joint_eta`` and its robot's limits).
+        X: (N+1, 2n) linearisation trajectory (the rows' reference values ``q^d_τ``).
+        N: Horizon of the problem.
+    """
+    stack, robot = scenario.stack, scenario.robot
+    if not getattr(stack, "joint_limits", False):
+        return ()
+    lo, hi = robot.q_lower, robot.q_upper
+    # Pinocchio writes "no limit" (continuous joints) as ±DBL_MAX: no bound
+    lo = np.where(np.abs(lo) < UNLIMITED, lo, -np.inf)
+    hi = np.where(np.abs(hi) < UNLIMITED, hi, np.inf)
+    return joint_limit_rows(lo, hi, X, float(stack.joint_eta), range(1, N + 1))
+
+
 def problem(
     scenario: Scenario,
     config: HCCConfig | None = None,
@@ -237,4 +264,5 @@ def problem(
         torque=torque_limits(scenario, model.u_ref),
         prestabilized=bool(cfg.prestabilize),
         dt=float(stack.dt),
+        rows=joint_limits(scenario, X, model.N),
     )
