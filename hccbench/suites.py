@@ -230,25 +230,32 @@ def _c(name: str, solvers: Sequence[str] = (), **settings: Any) -> ControllerSpe
 
 
 # -- the built-in suites (entry points of group hccbench.suites) -----------------------------------------------
-# default: a cross-section that finishes in minutes on 2 cores, every stack at the horizon of its file. The HCC
-# formulation of every suite but `paper` is `hcc-fast` (docs/method.md 8.1 "the fastest at equal cost", named
-# explicitly): the docs/method.md 11 problem solved by the Riccati dual method, the same optimum as the `hcc-sf` SDP
-# and 5-300x faster (reports/benchmarks/README.md: DIPC N = 30 about 0.4 s vs 0.5-1 s, Panda N = 30 about 0.2 s vs
-# 45-100 s, where the SDP's last level also failed). The DIPC keeps the paper's history-feedback `hcc` because the
-# cs-weighted ablation is measured against it (at N = 30 one solve of about 10 s, shared by the seeds).
+# default: a cross-section that finishes in minutes on 2 cores, every stack at the horizon of its file.
+# The one recommended HCC (issue 12 item 6, docs/method.md 8.1 and 12): every suite but `paper` (and the studies
+# that compare formulations) runs DEFAULT_HCC. It is `hcc-iter` without re-linearisation: the docs/method.md 11
+# problem solved by the Riccati dual (`hcc-fast`) and re-solved with its terminal bounds tightened by the
+# Monte-Carlo model error on its own iteration bank (docs/promise.md), because plain `hcc-fast` keeps its
+# covariance promise on the linear model but not on the nonlinear arms: at 1000 runs on the UR5 its level-2
+# promise ratio is 1.105 [1.03, 1.21] and its level-1 variance 0.51x OSC on two axes, against 1.04 [0.97, 1.14] and
+# at most 0.47x for this variant (reports/arms/README.md). Re-linearisation (hcc-iter's default) is off: on every
+# arm stack the first re-linearised iterate was infeasible (a lower level's terminal mean targets not reachable
+# on the re-linearised model), so hcc-iter returned its base hcc-fast solve unchanged (all five arm stacks).
+# The DIPC keeps the paper's history-feedback `hcc` beside it because the cs-weighted ablation is measured
+# against it (at N = 30 one solve of about 10 s, shared by the seeds).
+DEFAULT_HCC_NAME = "hcc-iter"
+DEFAULT_HCC_SETTINGS: dict[str, Any] = {"relinearize": False}
 DEFAULT_BASELINES = (_c("osc"), _c("hqp"))
+DEFAULT_HCC = _c(DEFAULT_HCC_NAME, **DEFAULT_HCC_SETTINGS)
 DEFAULT_STACKS: tuple[SuiteEntry, ...] = (
     SuiteEntry(
         "dipc_paper",
         # cs-weighted: the ablation (one SDP, summed costs, no hierarchy) shows what the hierarchy is worth
-        (*DEFAULT_BASELINES, _c("hcc"), _c("hcc-fast", **SF_STATE), _c("cs-weighted")),
+        (*DEFAULT_BASELINES, _c("hcc"), DEFAULT_HCC, _c("cs-weighted")),
         samples=1000,
         seeds=(0, 1, 2),
     ),
-    SuiteEntry(
-        "panda_reach", (*DEFAULT_BASELINES, _c("hcc-fast", **SF_STATE)), samples=200, seeds=(0, 1), optional=True
-    ),
-    SuiteEntry("ur5_reach", (*DEFAULT_BASELINES, _c("hcc-fast", **SF_STATE)), samples=200, seeds=(0, 1), optional=True),
+    SuiteEntry("panda_reach", (*DEFAULT_BASELINES, DEFAULT_HCC), samples=200, seeds=(0, 1), optional=True),
+    SuiteEntry("ur5_reach", (*DEFAULT_BASELINES, DEFAULT_HCC), samples=200, seeds=(0, 1), optional=True),
 )
 
 
@@ -256,10 +263,10 @@ def default_suite() -> Suite:
     """The ``default`` suite (``hccbench run``): a cross-section, every stack at its own horizon."""
     return Suite(
         "default",
-        "cross-section at each stack's own horizon: DIPC (osc, hqp, hcc, hcc-fast, cs-weighted), Panda and UR5 "
-        "(osc, hqp, hcc-fast); clarabel",
+        f"cross-section at each stack's own horizon: DIPC (osc, hqp, hcc, {DEFAULT_HCC_NAME}, cs-weighted), Panda "
+        f"and UR5 (osc, hqp, {DEFAULT_HCC_NAME}); clarabel",
         DEFAULT_STACKS,
-        (*DEFAULT_BASELINES, _c("hcc-fast", **SF_STATE)),
+        (*DEFAULT_BASELINES, DEFAULT_HCC),
     )
 
 
@@ -274,19 +281,20 @@ def paper_suite() -> Suite:
 
 
 def all_robots_suite() -> Suite:
-    """Every registered stack of every built-in robot, with osc, hqp and hcc-fast at the stack's own horizon.
+    """Every registered stack of every built-in robot, with osc, hqp and the default HCC at the stack's own horizon.
 
     Stacks with torque limits (issue 7) also run the history formulation ``hcc``, which imposes them as input
-    chance constraints (hcc-fast falls back to the hcc-sf SDP there).
+    chance constraints (hcc-fast, the default HCC's base, falls back to the hcc-sf SDP there).
     """
-    ctrls = (_c("osc"), _c("hqp"), _c("hcc-fast", **SF_STATE))
+    ctrls = (_c("osc"), _c("hqp"), DEFAULT_HCC)
     entries = []
     for t in registry.names("tasks"):
         limited = resolve_task(t).torque_limit is not None
         entries.append(SuiteEntry(t, (*ctrls, _c("hcc")) if limited else ctrls, samples=200, seeds=(0,)))
     return Suite(
         "all-robots",
-        "every built-in robot with its registered stacks: osc, hqp, hcc-fast (and hcc where torque limits are set)",
+        f"every built-in robot with its registered stacks: osc, hqp, {DEFAULT_HCC_NAME} (and hcc where torque limits "
+        "are set)",
         tuple(entries),
         ctrls,
     )
@@ -298,7 +306,7 @@ def robustness_suite() -> Suite:
     The controllers keep the nominal model; only the simulated plant changes (:mod:`hccbench.mismatch`), the same
     for every controller of a comparison, with the same noise. Stacks at their own horizon, 200 runs, seed 0.
     """
-    ctrls = (*DEFAULT_BASELINES, _c("hcc-fast", **SF_STATE))
+    ctrls = (*DEFAULT_BASELINES, DEFAULT_HCC)
     stacks = ("dipc_paper", "panda_reach", "ur5_reach", "z1_reach", "so101_reach", "talos_upper_reach")
     levels = (0.0, 0.05, 0.10, 0.20)  # fraction of every link's mass and rotational inertia
     entries = tuple(
@@ -308,7 +316,8 @@ def robustness_suite() -> Suite:
     )
     return Suite(
         "robustness",
-        "model mismatch: one stack per robot, link masses and inertias off by 0/5/10/20 %: osc, hqp, hcc-fast",
+        "model mismatch: one stack per robot, link masses and inertias off by 0/5/10/20 %: osc, hqp, "
+        + DEFAULT_HCC_NAME,
         entries,
         ctrls,
     )

@@ -162,7 +162,7 @@ def test_solver_multiplies_only_controllers_that_solve_with_it():
     p = suites.expand(suite, f)[0]
     labels = [c.label for c in p.cells]
     # hcc-sf solves with the back-end: one cell per back-end; hcc-fast uses it only as a fallback: one cell
-    assert labels == ["osc w/o", "hcc-fast[clarabel]{hierarchy=state}", "hcc-sf[clarabel]", "hcc-sf[scs]", "osc"]
+    assert labels == ["osc w/o", "hcc-fast[clarabel]", "hcc-sf[clarabel]", "hcc-sf[scs]", "osc"]
     from hccbench import registry
 
     uses = {n: registry.backend_use(registry.load("controllers", n)) for n in registry.names("controllers")}
