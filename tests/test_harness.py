@@ -209,7 +209,7 @@ def test_a_task_by_name_and_by_path_is_one_experiment(tmp_path):
     for path in (other, edited):
         (p,) = suites.expand(suite, suites.Filters(tasks=[str(path)]))
         assert p.task == str(path) and p.samples == 100
-        assert {c.controller for c in p.cells} == {"osc", "hqp", "hcc-fast"}
+        assert {c.controller for c in p.cells} == {"osc", "hqp", suites.DEFAULT_HCC_NAME}
     # the default suite overrides no horizon; --horizon does, and says so
     notes: list[str] = []
     assert all(p.stack.horizon == p.file_horizon for p in suites.expand(suite, None, notes))
