@@ -235,9 +235,10 @@ def _c(name: str, solvers: Sequence[str] = (), **settings: Any) -> ControllerSpe
 # that compare formulations) runs DEFAULT_HCC. It is `hcc-iter` without re-linearisation: the docs/method.md 11
 # problem solved by the Riccati dual (`hcc-fast`) and re-solved with its terminal bounds tightened by the
 # Monte-Carlo model error on its own iteration bank (docs/promise.md), because plain `hcc-fast` keeps its
-# covariance promise on the linear model but not on the nonlinear arms: at 1000 runs on the UR5 its level-2
-# promise ratio is 1.105 [1.03, 1.21] and its level-1 variance 0.51x OSC on two axes, against 1.04 [0.97, 1.14] and
-# at most 0.47x for this variant (reports/arms/README.md). Re-linearisation (hcc-iter's default) is off: on every
+# covariance promise on the linear model but not on the nonlinear arms: on the UR5 (1000 runs, seed 0, one paired
+# comparison) its level-2 promise ratio is 1.105 [1.03, 1.21] and its level-1 variance 0.51x OSC's on two axes,
+# against 1.04 [0.97, 1.14] and at most 0.47x for this variant; the targets table of every arm stack is
+# reports/arms/README.md (python -m hccbench.arms). Re-linearisation (hcc-iter's default) is off: on every
 # arm stack the first re-linearised iterate was infeasible (a lower level's terminal mean targets not reachable
 # on the re-linearised model), so hcc-iter returned its base hcc-fast solve unchanged (all five arm stacks).
 # The DIPC keeps the paper's history-feedback `hcc` beside it because the cs-weighted ablation is measured
