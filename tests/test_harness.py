@@ -174,7 +174,7 @@ def test_solver_multiplies_only_controllers_that_solve_with_it():
     p = suites.expand(suite, f)[0]
     labels = [c.label for c in p.cells]
     # hcc-sf solves with the back-end: one cell per back-end; hcc-fast uses it only as a fallback: one cell
-    assert labels == ["osc w/o", "hcc-fast[clarabel]{hierarchy=state}", "hcc-sf[clarabel]", "hcc-sf[scs]", "osc"]
+    assert labels == ["osc w/o", "hcc-fast[clarabel]", "hcc-sf[clarabel]", "hcc-sf[scs]", "osc"]
     from hccbench import registry
 
     uses = {n: registry.backend_use(registry.load("controllers", n)) for n in registry.names("controllers")}
@@ -221,7 +221,7 @@ def test_a_task_by_name_and_by_path_is_one_experiment(tmp_path):
     for path in (other, edited):
         (p,) = suites.expand(suite, suites.Filters(tasks=[str(path)]))
         assert p.task == str(path) and p.samples == 100
-        assert {c.controller for c in p.cells} == {"osc", "hqp", "hcc-fast"}
+        assert {c.controller for c in p.cells} == {"osc", "hqp", suites.DEFAULT_HCC_NAME}
     # the default suite overrides no horizon; --horizon does, and says so
     notes: list[str] = []
     assert all(p.stack.horizon == p.file_horizon for p in suites.expand(suite, None, notes))
