@@ -12,6 +12,7 @@ from __future__ import annotations
 import re
 import textwrap
 from dataclasses import replace
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -79,6 +80,29 @@ def test_docstring_example_runs() -> None:
     assert isinstance(sol, api.Solution) and sol.ok
     assert sol.K is not None and sol.K.shape == (20, 2, 4)
     assert sol.report is not None and sol.report.levels[0].certificates["dual_gap"] >= 0
+
+
+def test_readme_example_runs_verbatim(capsys: pytest.CaptureFixture[str]) -> None:
+    """The README's "Use the solver directly" snippet, extracted and run as written."""
+    readme = (Path(__file__).resolve().parent.parent / "README.md").read_text(encoding="utf-8")
+    section = readme.split("\n## Use the solver directly", 1)
+    assert len(section) == 2, "README.md has no 'Use the solver directly' section"
+    m = re.search(r"^```python\n(.*?)^```", section[1].split("\n## ", 1)[0], re.MULTILINE | re.DOTALL)
+    assert m is not None, "no ```python block in the section"
+    scope: dict[str, object] = {}
+    exec(compile(m.group(1), "README-example", "exec"), scope)  # noqa: S102 - the documented example
+    sol, system, levels = scope["sol"], scope["system"], scope["levels"]
+    assert isinstance(sol, api.Solution) and sol.ok, sol.message
+    assert capsys.readouterr().out.splitlines()[0] == "ok (20, 2, 4)"  # what the snippet's comment says
+    assert isinstance(system, api.LTVSystem) and sol.K is not None and sol.k is not None and sol.cov is not None
+    # the printed predictions are the exact propagation of the returned policy, and they meet the bounds
+    _, P = _propagate(replace(system, x0_mean=np.zeros(4)), sol.K, sol.k)
+    assert np.abs(sol.cov - P).max() <= 1e-9 * float(np.abs(P).max())
+    for lv in levels:
+        G = np.asarray(lv.G)
+        bound = np.asarray(lv.sigma_d, dtype=float)[0, 0]
+        assert (G @ P[-1] @ G.T)[0, 0] <= bound * (1 + 1e-6), lv.name  # the dual's exact check (~1e-7 relative)
+    assert sol.report is not None and all(lv.certificates["dual_gap"] >= 0 for lv in sol.report.levels)
 
 
 @pytest.fixture(scope="module")
