@@ -31,7 +31,7 @@ from hccbench.cellgroups import RATIO_REFERENCE, Group, group_name, group_title,
 from hccbench.document import Block, from_template, load_template, render_html, render_markdown
 from hccbench.fmt import MISSING, fraction, num, squared, with_ci
 from hccbench.report_plots import write_plots
-from hccbench.report_sections import diagnostics_blocks, environment, provenance_blocks
+from hccbench.report_sections import diagnostics_blocks, environment, provenance_blocks, receding_blocks
 from hccbench.store import Store
 from hccbench.style import REFERENCE_LABEL, legend_note, short_labels
 
@@ -525,6 +525,7 @@ def build_report(directory: str | os.PathLike[str], plots: bool = True) -> list[
         "verdicts": verdicts,
         "results": results_blocks(gs, pl),
         "diagnostics": diagnostics_blocks(gs),
+        "receding": receding_blocks(cells),
         "backends": backends_blocks(cells, limit, pl),
         "failures": failures_blocks(cells),
         "recordings": recordings_blocks(cells, d),

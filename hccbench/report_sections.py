@@ -167,3 +167,63 @@ def diagnostics_blocks(groups: Iterable[Group]) -> list[Block]:
     if not rows:
         return [Block("p", "No cell of this store solved per-level problems (no HCC formulation ran).")]
     return [Block("table", DIAGNOSTICS_HEADER, rows)]
+
+
+# ============================================================================================ receding horizon
+RECEDING_HEADER = [
+    "stack",
+    "controller",
+    "seed",
+    "re-solves",
+    "failed",
+    "wall p50 (s)",
+    "wall p99 (s)",
+    "CPU p50 (s)",
+    "CPU p99 (s)",
+    "Δt (s)",
+    "within Δt",
+]
+
+
+def receding_rows(cells: Iterable[Mapping[str, Any]]) -> list[list[str]]:
+    """One row per cell of a receding-horizon controller (``info["details"]["receding"]["summary"]``, hcc-mpc)."""
+    rows = []
+    for c in cells:
+        info = c.get("info") or {}
+        summ = ((info.get("details") or {}).get("receding") or {}).get("summary")
+        if not summ:
+            continue
+        wall, cpu = summ.get("wall") or {}, summ.get("cpu") or {}
+        within = summ.get("within_period")
+        rows.append(
+            [
+                f"{c['robot']}/{c['task']} N={c['horizon']}",
+                str(c["label"]),
+                str(c["seed"]),
+                str(summ.get("count", 0)),
+                str(summ.get("failures", 0)),
+                num(wall.get("p50")),
+                num(wall.get("p99")),
+                num(cpu.get("p50")),
+                num(cpu.get("p99")),
+                num(summ.get("control_period")),
+                "—" if within is None else f"{100.0 * within:.0f} %",
+            ]
+        )
+    return rows
+
+
+def receding_blocks(cells: Iterable[Mapping[str, Any]]) -> list[Block]:
+    """The re-solve times of the receding-horizon cells against the control period, or a sentence when none ran."""
+    rows = receding_rows(cells)
+    if not rows:
+        return [Block("p", "No receding-horizon controller (hcc-mpc) ran in this store.")]
+    return [
+        Block(
+            "p",
+            "Per cell: the re-solves during the rollout (one per re-solve step for the whole batch, docs/method.md"
+            " §12 D13), those that failed and kept the plan, and the percentiles of their wall and CPU time"
+            " (measurement, re-linearisation, problem build and solve) against the control period Δt.",
+        ),
+        Block("table", RECEDING_HEADER, rows),
+    ]
