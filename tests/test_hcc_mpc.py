@@ -28,6 +28,7 @@ from test_sim import check_statistics, linear_robot, mc_statistics
 from hccbench.controllers.hcc_fast import HCCFast
 from hccbench.controllers.hcc_mpc import (
     HCCMPC,
+    RecedingPolicy,
     batch_moments,
     consistent_targets,
     nominal_rollout,
@@ -35,8 +36,10 @@ from hccbench.controllers.hcc_mpc import (
     time_summary,
 )
 from hccbench.errors import UsageError
+from hccbench.fmt import num
 from hccbench.hcc import build
 from hccbench.hcc.perstage.stack import dual_levels, solve_stack
+from hccbench.report_sections import receding_rows
 from hccbench.scenario import Scenario, build_scenario
 from hccbench.sim import rollout
 from hccbench.taskfile import load_task_file, resolve_task
@@ -154,7 +157,24 @@ def test_the_re_solve_record_has_times_and_the_linear_promise(linear: Scenario) 
         assert r["horizon"] == linear.N - r["step"] and r["runs"] == 50 and r["cpu"] >= 0
         # each re-solve meets its own (margin-scaled) terminal bounds on the linear model
         assert all(v <= 1.0 + 1e-6 for v in r["pred_promise"].values()), r["pred_promise"]
-    json.dumps(pol.info)  # the record is stored as JSON
+    info = json.loads(json.dumps(pol.info))  # the record is stored as JSON
+    cell = {"robot": "linear2", "task": "linear2_mpc", "horizon": linear.N, "label": "hcc-mpc", "seed": 0, "info": info}
+    (row,) = receding_rows([cell, {**cell, "info": {"details": {}}}])  # the report's row; other cells have none
+    assert row[3:5] == ["3", "0"] and row[5] == num(summ["wall"]["p50"]) and row[8] == num(summ["cpu"]["p99"])
+
+
+def test_runs_the_simulator_froze_are_left_out_of_the_moments(linear: Scenario) -> None:
+    pol = HCCMPC(**LINEAR_RECEDING).prepare(linear)
+    policy = pol.policy
+    assert isinstance(policy, RecedingPolicy)
+    X = linear.initial_states(linear.bank(0, 4))
+    policy.reset(X)
+    U = policy.act(0, X)
+    Xn, Un = X + 0.01, U.copy()
+    Xn[2], Un[2] = X[2], 0.0  # what sim.rollout does to a diverged run: frozen state, zero torque
+    Un[1] = 0.0  # zero torque alone (a run that moved) stays
+    policy.observe(0, X, Un, Xn)
+    assert policy.live is not None and policy.live.tolist() == [True, True, False, True]
 
 
 # ---------------------------------------------------------------------------------------- DIPC (nonlinear)

@@ -297,9 +297,9 @@ class RecedingPolicy(BatchPolicy):
         return p.policy.act(k - p.start, X)
 
     def observe(self, k: int, X: np.ndarray, U: np.ndarray, Xnext: np.ndarray) -> None:
-        """Mark the runs the simulator froze (diverged: the state did not move) as left out of the moments."""
+        """Leave the runs the simulator froze (diverged: zero torque, a state that did not move) out of the moments."""
         if self.live is not None and self.live.shape[0] == X.shape[0]:
-            self.live &= ~np.all(Xnext == X, axis=1)
+            self.live &= ~(np.all(Xnext == X, axis=1) & np.all(U == 0.0, axis=1))
 
     def _resolve(self, k: int, X: np.ndarray) -> None:
         t0, c0 = time.perf_counter(), time.process_time()
