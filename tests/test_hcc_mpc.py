@@ -31,6 +31,7 @@ from hccbench.controllers.hcc_mpc import (
     RecedingPolicy,
     batch_moments,
     consistent_targets,
+    give_way,
     nominal_rollout,
     resolve_steps,
     time_summary,
@@ -235,6 +236,28 @@ def test_re_linearised_targets_are_made_consistent_lower_levels_give_way() -> No
     for a, b in zip(raw.levels[:2], fixed.levels[:2], strict=True):  # EE and tool: consistent, kept
         np.testing.assert_allclose(b.target, a.target, rtol=0, atol=1e-9 * (1 + np.abs(a.target).max()))
     assert np.abs(fixed.levels[2].target - raw.levels[2].target).max() > 1e-6  # the posture level gives way
+
+
+def test_an_unreachable_lower_mean_target_gives_way() -> None:
+    # Z1: EE (3) + tool (2) leave one null-space direction of 6 joints; with 5 steps left the posture level's input
+    # reaches at most 5 terminal directions, so its 6 mean rows cannot all be met: it keeps its bounds, moves its
+    # target to where the higher levels' plan takes it, and the higher levels are kept as solved
+    sc = build_scenario(resolve_task("z1_reach").with_overrides(horizon=10))
+    j, n = 5, sc.robot.n
+    x0 = sc.X_ref[j] + np.concatenate([np.full(n, 0.01), np.zeros(n)])
+    problem = consistent_targets(build.problem(sc, X=sc.X_ref[j:], U=sc.U_ref[j:], x0=x0, x0_cov=1e-4 * np.eye(2 * n)))
+    res = solve_stack(problem, dual_levels(), hierarchy="state")
+    assert res.status == "infeasible" and len(res.tasks) == 3 and res.tasks[2].info["mean_status"] == "infeasible"
+    moved = give_way(problem, 2, res)
+    given = {k: (res.tasks[k].K, res.tasks[k].v) for k in range(2)}
+    again = solve_stack(moved, dual_levels(), hierarchy="state", given=given)
+    assert again.status == "ok", again.message
+    for a, b in zip(problem.levels[:2], moved.levels[:2], strict=True):
+        assert np.array_equal(a.target, b.target)
+    # the posture level's own mean input is zero: its terminal mean is the higher levels' (to the KKT round-off)
+    assert again.mean is not None and res.tasks[1].mean is not None and res.tasks[1].sys is not None
+    m_hi = res.tasks[1].sys.dx_mean(res.tasks[1].mean)[-1]
+    assert np.abs(again.mean[-1] - m_hi).max() <= 1e-9 * max(1.0, float(np.abs(m_hi).max()))
 
 
 # ---------------------------------------------------------------------------------------- registration

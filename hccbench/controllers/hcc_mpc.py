@@ -76,6 +76,7 @@ __all__ = [
     "RecedingPolicy",
     "batch_moments",
     "consistent_targets",
+    "give_way",
     "predicted_promises",
     "nominal_rollout",
     "resolve_steps",
@@ -211,6 +212,36 @@ def consistent_targets(problem: Problem, rcond: float = 1e-8) -> Problem:
     return replace(problem, levels=tuple(new))
 
 
+def _unreachable_mean_level(res: StackResult) -> int | None:
+    """The failed level of a stack whose mean part was infeasible (its terminal mean target unreachable), if any.
+
+    Level 1 never gives way (its target is the stack's purpose); None when the stack did not fail that way.
+    """
+    if res.status == "ok" or len(res.tasks) < 2:
+        return None
+    last = res.tasks[-1]
+    return len(res.tasks) - 1 if last.info.get("mean_status") == "infeasible" else None
+
+
+def give_way(problem: Problem, i: int, res: StackResult) -> Problem:
+    """Level ``i``'s terminal mean target moved to where the higher levels' plan takes its task.
+
+    ``μ^d_{i,N} := h_i(x^lin_N) + S^pos G_{i,N} m_N`` with ``m_N`` the terminal mean deviation of the closed loop of
+    levels ``1..i−1`` (``res.tasks[i−1]``): its own zero mean input then meets every equality (S-10) it imposes
+    (the preserved ones already hold), so the level keeps its covariance bounds and costs and gives up only its
+    mean target for this re-solve. Used when the target is unreachable with the level's null-space input over the
+    remaining horizon (the 6-joint arms' posture level: 6 target rows, one null-space direction, 5-10 steps).
+    """
+    prev = res.tasks[i - 1]
+    assert prev.sys is not None and prev.mean is not None
+    m_N = prev.sys.dx_mean(prev.mean)[-1]
+    lv = problem.levels[i]
+    target = lv.h_ref[-1, : lv.n_pos] + lv.G[-1, : lv.n_pos] @ m_N
+    levels = list(problem.levels)
+    levels[i] = replace(lv, target=target)
+    return replace(problem, levels=tuple(levels))
+
+
 def predicted_promises(problem: Problem, cov_N: np.ndarray) -> dict[str, float]:
     """``λ_max(S^pos G_{i,N} Σ_N G_{i,N}ᵀ S^posᵀ, Σ^d_i)`` per level: the linear model's own promise ratio."""
     out = {}
@@ -321,6 +352,17 @@ class RecedingPolicy(BatchPolicy):
             s0 = time.perf_counter()
             res = solve_stack(problem, dual_levels(dopts, fallback, sopts, warm), self.hierarchy,
                               time_limit=self.time_limit)  # fmt: skip
+            gave_way: list[str] = []
+            while (i := _unreachable_mean_level(res)) is not None:  # that level gives way in mean (module doc)
+                gave_way.append(problem.levels[i].name)
+                problem = give_way(problem, i, res)
+                given = {k: (res.tasks[k].K, res.tasks[k].v) for k in range(i)}
+                kept = [dict(t.multipliers) for t in res.tasks[:i]]
+                res = solve_stack(problem, dual_levels(dopts, fallback, sopts, warm), self.hierarchy, given=given,
+                                  time_limit=self.time_limit)  # fmt: skip
+                for k, m in enumerate(kept):
+                    res.tasks[k].multipliers = m
+            entry["gave_way"] = gave_way
             entry["solve_wall"] = time.perf_counter() - s0
             entry["status"], entry["message"] = res.status, res.message
             entry["evaluations"] = _evaluations(res)

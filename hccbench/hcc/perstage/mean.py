@@ -59,8 +59,11 @@ def solve_mean(problem: Problem, i: int, sys: TaskSystem) -> tuple[list[np.ndarr
         H[offs[t] : offs[t + 1], offs[t] : offs[t + 1]] += R[t]
     E = np.vstack([SG @ Gam[N] for SG in SGs])
     ne = E.shape[0]
-    KKT = np.block([[2 * H, E.T], [E, np.zeros((ne, ne))]])
-    sol = np.linalg.lstsq(KKT, np.concatenate([-2 * g, e]), rcond=None)[0]
+    # the cost block is scaled to unit size: u is invariant, but with cost weights ~1e3 and dependent equality rows
+    # (consistent targets of a re-solve) the unscaled KKT (condition ~1e27) returned a u off E u = e by 1e-7
+    hs = float(np.abs(H).max()) or 1.0
+    KKT = np.block([[2 * H / hs, E.T], [E, np.zeros((ne, ne))]])
+    sol = np.linalg.lstsq(KKT, np.concatenate([-2 * g / hs, e]), rcond=None)[0]
     u = sol[:P]
     status = "ok" if np.linalg.norm(E @ u - e) <= 1e-8 * (1.0 + np.linalg.norm(e)) else "infeasible"
     m = mf + np.einsum("tap,p->ta", Gam, u)
