@@ -260,6 +260,20 @@ def test_an_unreachable_lower_mean_target_gives_way() -> None:
     assert np.abs(again.mean[-1] - m_hi).max() <= 1e-9 * max(1.0, float(np.abs(m_hi).max()))
 
 
+def test_a_re_solve_that_gives_way_runs_on_to_the_end() -> None:
+    # Z1 at N = 10, one re-solve at step 5: with 5 steps left the posture level gives way in mean (above)
+    sc = build_scenario(resolve_task("z1_reach").with_overrides(horizon=10))
+    pol = HCCMPC(period=5).prepare(sc)
+    policy = pol.policy
+    assert isinstance(policy, RecedingPolicy)
+    bank = sc.bank(0, 40)
+    ro = rollout(sc.sim_plant, policy, sc.initial_states(bank), bank, sc.N)
+    (r,) = pol.info["details"]["receding"]["resolves"]
+    assert r["status"] == "ok" and r["gave_way"] == ["posture"], r
+    assert policy.plan.start == 5 and policy.plan.policy.K.shape[0] == 5  # the new plan covers steps 5..9
+    assert np.all(np.isfinite(ro.X)) and not ro.diverged.any()
+
+
 # ---------------------------------------------------------------------------------------- registration
 def test_hcc_mpc_is_listed() -> None:
     res = subprocess.run(

@@ -332,14 +332,14 @@ class RecedingPolicy(BatchPolicy):
         if self.live is not None and self.live.shape[0] == X.shape[0]:
             self.live &= ~(np.all(Xnext == X, axis=1) & np.all(U == 0.0, axis=1))
 
-    def _resolve(self, k: int, X: np.ndarray) -> None:
+    def _resolve(self, step: int, X: np.ndarray) -> None:
         t0, c0 = time.perf_counter(), time.process_time()
-        entry: dict[str, Any] = {"step": int(k), "horizon": int(self.scenario.N - k), "warm": bool(self.warm)}
+        entry: dict[str, Any] = {"step": int(step), "horizon": int(self.scenario.N - step), "warm": bool(self.warm)}
         try:
             x_bar, cov, used = batch_moments(X, self.live if self.live is not None else None)
             entry["runs"] = used
             plan = self.plan
-            pol, off = plan.policy, k - plan.start
+            pol, off = plan.policy, step - plan.start
             if self.relinearize:
                 Xl, Ul = nominal_rollout(self.scenario.plant, x_bar, pol.X_ref[off:], pol.U_ref[off:],
                                          pol.K[off:], pol.v[off:])  # fmt: skip
@@ -356,12 +356,12 @@ class RecedingPolicy(BatchPolicy):
             while (i := _unreachable_mean_level(res)) is not None:  # that level gives way in mean (module doc)
                 gave_way.append(problem.levels[i].name)
                 problem = give_way(problem, i, res)
-                given = {k: (res.tasks[k].K, res.tasks[k].v) for k in range(i)}
+                given = {h: (res.tasks[h].K, res.tasks[h].v) for h in range(i)}
                 kept = [dict(t.multipliers) for t in res.tasks[:i]]
                 res = solve_stack(problem, dual_levels(dopts, fallback, sopts, warm), self.hierarchy, given=given,
                                   time_limit=self.time_limit)  # fmt: skip
-                for k, m in enumerate(kept):
-                    res.tasks[k].multipliers = m
+                for t, mult in zip(res.tasks, kept, strict=False):  # the given levels' multipliers, for warm starts
+                    t.multipliers = mult
             entry["gave_way"] = gave_way
             entry["solve_wall"] = time.perf_counter() - s0
             entry["status"], entry["message"] = res.status, res.message
@@ -373,7 +373,7 @@ class RecedingPolicy(BatchPolicy):
                 entry["pred_promise"] = predicted_promises(problem, res.Sigma[-1])
             if res.status == "ok" and res.loop is not None:
                 new = StateFeedbackPolicy(problem.model.x_ref, problem.model.u_ref, res.loop.H, res.loop.v)
-                self.plan = _Plan(k, new, [dict(t.multipliers) for t in res.tasks])
+                self.plan = _Plan(step, new, [dict(t.multipliers) for t in res.tasks])
         except (np.linalg.LinAlgError, FloatingPointError, ValueError) as exc:
             entry["status"] = "numerical_error"
             entry["message"] = f"{type(exc).__name__}: {exc}".splitlines()[0]
