@@ -38,6 +38,7 @@ Adding a stack to a suite is one line in :data:`DEFAULT_STACKS` (or the suite's 
 
 from __future__ import annotations
 
+import dataclasses
 import os
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -47,7 +48,7 @@ from typing import Any
 from hccbench import registry
 from hccbench.errors import UnknownPluginError, UsageError
 from hccbench.labels import NOISE_FREE_LABEL, REFERENCE_CONTROLLER, cell_label
-from hccbench.mismatch import mismatched_stack
+from hccbench.mismatch import Mismatch
 from hccbench.overrides import check_used, declared_settings, parse_set
 from hccbench.taskfile import TaskStack, resolve_task
 
@@ -264,11 +265,21 @@ def default_suite() -> Suite:
 
 
 def paper_suite() -> Suite:
-    """The ``paper`` suite: the paper's DIPC scenario (Table I) at the file's N = 30."""
+    """The ``paper`` suite: the paper's DIPC scenario (Table I) at the file's N = 30, and its calibrated reference.
+
+    ``dipc_paper``: osc w/o, osc, hcc (the paper's formulation) and hcc-sf beside it; ``dipc_paper_calibrated``
+    (OSC gains calibrated to the paper's OSC w/o terminal means, :mod:`hccbench.calibration`): osc w/o, osc and
+    hcc solved on that calibrated reference. 1000 runs, seed 0; rendered by ``hccbench report DIR --template
+    paper`` (:mod:`hccbench.paper`).
+    """
     return Suite(
         "paper",
-        "the paper's DIPC scenario (Table I): osc w/o, osc, hcc (and hcc-sf beside it); 1000 runs",
-        (SuiteEntry("dipc_paper", (_c("osc"), _c("hcc"), _c("hcc-sf", **SF_STATE)), samples=1000, seeds=(0,)),),
+        "the paper's DIPC scenario (Table I): osc w/o, osc, hcc (and hcc-sf beside it), and osc, hcc on the "
+        "calibrated OSC reference; 1000 runs",
+        (
+            SuiteEntry("dipc_paper", (_c("osc"), _c("hcc"), _c("hcc-sf", **SF_STATE)), samples=1000, seeds=(0,)),
+            SuiteEntry("dipc_paper_calibrated", (_c("osc"), _c("hcc")), samples=1000, seeds=(0,)),
+        ),
         (_c("osc"), _c("hcc")),
     )
 
@@ -290,6 +301,17 @@ def all_robots_suite() -> Suite:
         tuple(entries),
         ctrls,
     )
+
+
+def mismatched_stack(stack: TaskStack, fraction: float, seed: int = 0) -> TaskStack:
+    """``stack`` simulated with every link mass and inertia off by ``fraction`` (the ``robustness`` suite).
+
+    The stack keeps its other settings (its own friction and delay, if it states a mismatch) and is renamed
+    ``<name>-mm<percent>`` (e.g. ``panda_reach-mm10``) so that every level is its own row in a report.
+    """
+    base = stack.mismatch or Mismatch()
+    mm = dataclasses.replace(base, mass=float(fraction), inertia=float(fraction), seed=int(seed))
+    return stack.with_overrides(mismatch=mm, name=f"{stack.name}-mm{100 * fraction:g}")
 
 
 def robustness_suite() -> Suite:

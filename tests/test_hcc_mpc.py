@@ -1,4 +1,4 @@
-"""Receding-horizon HCC, ``hcc-mpc`` (issue 13 item 3, docs/method.md §12 D13).
+"""Receding-horizon HCC, ``hcc-mpc`` (issue 13 item 3, docs/method.md §12 D14).
 
 1. On an exactly linear plant (tests/fixtures/linear2.urdf, whose F and task maps are linear) with no model error,
    a re-solve from the batch's measured distribution is the tail of the one-shot optimum (principle of

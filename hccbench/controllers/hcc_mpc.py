@@ -17,7 +17,7 @@ same terminal time, the same terminal bounds ``Σ^d_i`` and mean targets, the ch
    fails (infeasible from the measured spread, time limit, numerical error) keeps the current plan; its status is
    recorded, the rollout goes on.
 
-**Choices** (issue 13 was silent; docs/method.md §12 D13):
+**Choices** (issue 13 was silent; docs/method.md §12 D14):
 
 * *One re-solve per step for the whole batch, about the batch's measured distribution*, not one per sample. The
   covariance problem of a distribution is what HCC solves; the bound ``Σ^d`` is a statement about the spread

@@ -1,4 +1,4 @@
-"""Time of one receding-horizon re-solve of ``hcc-mpc`` (docs/method.md §12 D13), against the control period.
+"""Time of one receding-horizon re-solve of ``hcc-mpc`` (docs/method.md §12 D14), against the control period.
 
 One re-solve at step 15 of N = 30 from a batch of 200 runs of the one-shot plan: batch moments, the noise-free
 rollout of the plan from the mean (re-linearisation), the problem build with consistent targets and the warm
