@@ -39,7 +39,6 @@ from typing import Any
 
 from hccbench.cellgroups import Group, groups
 from hccbench.errors import UsageError
-from hccbench.mismatch import mismatched_stack
 from hccbench.provenance import dirty_banner, git_state, require_clean
 from hccbench.store import Store
 from hccbench.suites import (
@@ -49,6 +48,7 @@ from hccbench.suites import (
     DEFAULT_HCC_SETTINGS,
     Suite,
     SuiteEntry,
+    mismatched_stack,
 )
 
 ARM_STACKS = ("panda_reach", "ur5_reach", "z1_reach", "so101_reach", "talos_upper_reach")
