@@ -105,6 +105,31 @@ def from_template(text: str, fields: Mapping[str, Any], blocks: Mapping[str, Seq
     return [Block("ul", [f"[{h}](#{slug(h)})" for h in heads]) if b.kind == CONTENTS else b for b in out]
 
 
+def text_blocks(text: str) -> list[Block]:
+    """Blocks of hand-written Markdown without placeholders (e.g. a report's ``notes.md``).
+
+    The chunks of :func:`from_template` (``$`` is literal here), and lists whose items start with ``- `` or
+    ``* `` and continue on indented lines.
+    """
+    out: list[Block] = []
+    for chunk in re.split(r"\n\s*\n", text.strip()):
+        lines = [line.rstrip() for line in chunk.strip("\n").splitlines()]
+        if lines and lines[0].lstrip().startswith(("- ", "* ")):
+            items: list[str] = []
+            for line in lines:
+                s = line.strip()
+                if line.startswith(("- ", "* ")):
+                    items.append(s[2:].strip())
+                elif items:
+                    items[-1] += " " + s
+                else:
+                    items.append(s)
+            out.append(Block("ul", items))
+        else:
+            out.extend(_chunk_blocks("\n".join(line.strip() for line in lines)))
+    return out
+
+
 # ============================================================================================ rendering
 def slug(text: str) -> str:
     """Anchor of a heading (GitHub's rule for plain text)."""

@@ -26,6 +26,7 @@ from hccbench import registry
 from hccbench.conic import make_solver
 from hccbench.controller import Policy
 from hccbench.labels import NOISE_FREE_LABEL, REFERENCE_CONTROLLER, cell_label
+from hccbench.linear_model import concat_rollouts, linear_metrics, linear_rollout, policy_linearisation, seed_promises
 from hccbench.metrics import compute_metrics
 from hccbench.results import ControllerRun
 from hccbench.scenario import Scenario, build_scenario
@@ -147,12 +148,21 @@ def _noise_free_run(sc: Scenario) -> ControllerRun:
     )
 
 
-def _simulate(sc: Scenario, req: RunRequest, bank: Any, X0: np.ndarray) -> ControllerRun:
+def _simulate(
+    sc: Scenario, req: RunRequest, banks: Sequence[Any], X0s: Sequence[np.ndarray], linear_model: bool = False
+) -> tuple[ControllerRun, dict[str, Any]]:
+    """Prepare (or unpickle) one run's policy and simulate it on every bank (runs concatenated in bank order).
+
+    Returns the run and its extra metrics: with several banks ``<task>.promise_seeds``, with ``linear_model``
+    the linear-model metrics of :mod:`hccbench.linear_model` (each bank's linear run right after its nonlinear
+    one, on the nominal plant the policy was designed on).
+    """
     run = ControllerRun(req.label, req.controller, req.solver, "ok", prepare_time=req.prepare_time)
+    extra: dict[str, Any] = {}
     if req.failure is not None:
         run.status, run.message = req.failure
         run.info = dict(req.info)
-        return run
+        return run, extra
     if req.policy is not None:
         pol: Policy = pickle.loads(req.policy)  # a fresh copy per comparison: no state leaks between seeds
     else:
@@ -166,18 +176,30 @@ def _simulate(sc: Scenario, req: RunRequest, bank: Any, X0: np.ndarray) -> Contr
         )
         if pol.policy is None and not run.message:
             run.message = "prepare returned no policy"
-        return run
+        return run, extra
     t0 = time.perf_counter()
+    lin = policy_linearisation(pol.policy) if linear_model else None
     try:
-        run.rollouts = rollout(sc.sim_plant, pol.policy, X0, bank, sc.N, sc.torque_limit)  # mismatched if stated
+        ros, lros = [], []
+        for bank, X0 in zip(banks, X0s, strict=True):
+            ros.append(rollout(sc.sim_plant, pol.policy, X0, bank, sc.N, sc.torque_limit))  # mismatched if stated
+            if lin is not None:
+                lros.append(linear_rollout(sc.plant, pol.policy, lin[0], lin[1], X0, bank))
+        run.rollouts = ros[0] if len(ros) == 1 else concat_rollouts(ros)
         run.task_states = sc.task_states(run.rollouts.X)
+        if len(ros) > 1:
+            extra.update(seed_promises(sc, ros))
+        if lin is not None:
+            lro = lros[0] if len(lros) == 1 else concat_rollouts(lros)
+            extra.update(linear_metrics(sc, req.label, req.controller, req.solver, lro, lin[0]))
     except MemoryError:
         raise
     except Exception as exc:  # noqa: BLE001 - a policy that raises during simulation fails its cell only
         run.status, run.message, run.rollouts = "error", f"simulation: {_one_line(exc)}", None
+        extra = {}
     run.sim_time = time.perf_counter() - t0
     run.info = pol.info  # after the rollout: policies may count events in it (e.g. HQP failures)
-    return run
+    return run, extra
 
 
 def _metrics(sc: Scenario, runs: list[ControllerRun]) -> dict[str, dict[str, Any]]:
@@ -194,6 +216,8 @@ def evaluate(
     *,
     record_path: str | None = None,
     scenario: Scenario | None = None,
+    pool: Sequence[int] = (),
+    linear_model: bool = False,
 ) -> Comparison:
     """Run one comparison.
 
@@ -205,6 +229,11 @@ def evaluate(
             run (the reference of the variance ratios) and the noise-free ``osc w/o`` are added if absent.
         record_path: Write a Rerun recording there (None: no recording).
         scenario: The scenario of ``stack`` if already built.
+        pool: Seeds whose banks ``scenario.bank(seed, samples)`` are concatenated into the comparison's runs, in
+            this order (empty: the one bank of ``seed``); every statistic is then computed on the pooled runs,
+            and ``<task>.promise_seeds`` holds each bank's own promise ratio.
+        linear_model: Also run every policy on its linear model (``<task>.lin_promise``,
+            :mod:`hccbench.linear_model`).
 
     Returns:
         The runs (noise-free reference first) and their metrics per label.
@@ -220,10 +249,16 @@ def evaluate(
     reqs = [r for r in reqs if not r.reference]
     if not any(r.label == REFERENCE_CONTROLLER for r in reqs):
         reqs.insert(0, RunRequest(REFERENCE_CONTROLLER, REFERENCE_CONTROLLER))
-    bank = sc.bank(seed, samples)
-    X0 = sc.initial_states(bank)
-    runs = [_noise_free_run(sc)] + [_simulate(sc, r, bank, X0) for r in reqs]
+    banks = [sc.bank(s, samples) for s in (pool or (seed,))]
+    X0s = [sc.initial_states(b) for b in banks]
+    runs, extras = [_noise_free_run(sc)], {}
+    for r in reqs:
+        run, extras[r.label] = _simulate(sc, r, banks, X0s, linear_model)
+        runs.append(run)
     metrics = _metrics(sc, runs)
+    for lab, extra in extras.items():
+        if metrics.get(lab, {}).get("status") == "ok":
+            metrics[lab].update(extra)
     comp = Comparison(sc, runs, metrics)
     if record_path:
         try:

@@ -76,6 +76,14 @@ def with_ci(v: Any, ci: Any, unit: str = "", sig: int = SIG) -> str:
     return s if not unit else f"{s} {unit}"
 
 
+def interval(ci: Any, sig: int = SIG) -> str:
+    """An interval alone, ``[lo, hi]`` (:data:`MISSING` when it is missing or not finite)."""
+    lo, hi = (None, None) if ci is None or len(ci) != 2 else (_finite(ci[0]), _finite(ci[1]))
+    if lo is None or hi is None:
+        return MISSING
+    return f"[{number(lo, sig)}, {number(hi, sig)}]"
+
+
 def squared(unit: str) -> str:
     """The unit of a variance: ``m`` -> ``m²``, ``rad`` -> ``rad²``, mixed ``m, rad`` -> ``m², rad²``."""
     if not unit:

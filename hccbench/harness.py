@@ -146,7 +146,18 @@ def _cell_config(
         "hccbench_version": __version__,
         "solver_version": versions.get(c.solver, ""),
         "code": code,
+        **_evaluation_options(p),
     }
+
+
+def _evaluation_options(p: ComparisonPlan) -> dict[str, Any]:
+    """What a comparison evaluates beyond the default (pooled banks, the linear model); {} for the default."""
+    out: dict[str, Any] = {}
+    if p.pool:
+        out["pool"] = list(p.pool)
+    if p.linear_model:
+        out["linear_model"] = True
+    return out
 
 
 def _prep_config(
@@ -188,7 +199,14 @@ def comparison_keys(p: ComparisonPlan, versions: dict[str, str], hasher: CodeHas
         if c.uses_sdp:
             keys.prepares[c.label] = config_key(_prep_config(stack_cfg, c, versions, code))
     keys.comparison = config_key(
-        {"stack": stack_cfg, "seed": p.seed, "samples": p.samples, "version": __version__, "code": codes}
+        {
+            "stack": stack_cfg,
+            "seed": p.seed,
+            "samples": p.samples,
+            "version": __version__,
+            "code": codes,
+            **_evaluation_options(p),
+        }
     )
     return keys
 
@@ -407,13 +425,15 @@ class Sweep:
                 elif pr.policy is not None:
                     r.policy = pr.policy
             reqs.append(r)
-        return CompareJob(comp.key, comp.plan.stack, comp.plan.seed, comp.plan.samples, reqs, comp.record_path)
+        p = comp.plan
+        return CompareJob(comp.key, p.stack, p.seed, p.samples, reqs, comp.record_path, p.pool, p.linear_model)
 
     @staticmethod
     def _desc(comp: _Comparison) -> str:
         p = comp.plan
         labels = ", ".join(c.label for c in comp.needed if not c.reference) or "reference"
-        return f"{p.stack.name} N={p.stack.horizon} seed={p.seed} S={p.samples}: {labels}"
+        seeds = f"seeds={','.join(map(str, p.pool))}" if p.pool else f"seed={p.seed}"
+        return f"{p.stack.name} N={p.stack.horizon} {seeds} S={p.samples}: {labels}"
 
     # -- results ---------------------------------------------------------------------------------------
     def _on_prepare(self, key: str, reply: Any) -> tuple[int, int, list[str]]:
@@ -654,9 +674,15 @@ def mark_dead_runs(store: Store) -> list[str]:
 
 
 # ===================================================================================== the command
-def _plan(args: argparse.Namespace) -> tuple[str, list[ComparisonPlan], list[str], dict[str, str]]:
-    """The suite's name, its comparisons, the notes and the back-end versions (nothing is written)."""
-    suite = suites.get_suite(args.suite or "default")
+def _plan(
+    args: argparse.Namespace, suite: suites.Suite | None = None
+) -> tuple[str, list[ComparisonPlan], list[str], dict[str, str]]:
+    """The suite's name, its comparisons, the notes and the back-end versions (nothing is written).
+
+    ``suite``: run this suite instead of the registered ``args.suite`` (a study's wrapper that narrows its own
+    suite, e.g. ``python -m hccbench.promise --variants``).
+    """
+    suite = suite if suite is not None else suites.get_suite(args.suite or "default")
     notes: list[str] = []
     plans = suites.expand(suite, suites.Filters.from_args(args), notes)
     _check_controllers(plans)
@@ -702,8 +728,10 @@ def dry_run(args: argparse.Namespace) -> list[str]:
     return head + lines
 
 
-def run_command(args: argparse.Namespace) -> int:
+def run_command(args: argparse.Namespace, suite: suites.Suite | None = None) -> int:
     """``hccbench run``: expand the suite, skip done cells, run the rest, write the store and the report.
+
+    ``suite``: run this suite instead of the registered ``args.suite`` (see :func:`_plan`).
 
     Returns:
         The exit code: 0 when every cell of the run is ok (or with ``--allow-failures``), 3 when some failed,
@@ -717,7 +745,7 @@ def run_command(args: argparse.Namespace) -> int:
     from hccbench.report import environment
 
     out = Path(args.out)
-    suite_name, plans, notes, versions = _plan(args)
+    suite_name, plans, notes, versions = _plan(args, suite)
     mode = _progress_mode(args)
     jobs = int(args.jobs or _cores())
     time_limit = float(args.time_limit or DEFAULT_TIME_LIMIT)

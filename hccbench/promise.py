@@ -1,52 +1,69 @@
 """Does HCC keep its covariance promise on the nonlinear robot? (issue 9; ``reports/promise``).
 
-``python -m hccbench.promise --samples 1000 --seeds 0,1 --out reports/promise`` runs every HCC variant on every
-built-in scenario with the same noise banks (common random numbers: one bank per seed shared by every
-variant), and writes ``promise.json`` (every number), ``README.md`` (the tables) and ``promise.png`` (the plot).
+A study of the harness: the suite :func:`promise_suite` (entry point ``promise`` of ``hccbench.suites``) names
+every HCC variant (:data:`VARIANTS`, controller specs with typed settings and the variant's label) on every
+built-in scenario and horizon (:data:`SCENARIOS`); ``hccbench run --suite promise`` (or this module's wrapper)
+runs it into a results store, and :func:`build_report` renders ``templates/promise.md`` from the store.
 
-Per scenario, variant and task:
+``python -m hccbench.promise --samples 1000 --seeds 0,1 --out reports/promise`` runs the suite into
+``--store`` (default ``runs/promise``, resumable: cells already stored are skipped) and writes
+``promise.json`` (every number of the report), ``README.md`` and ``promise.png`` into ``--out``.
+
+Each (scenario, horizon) is ONE comparison of the harness whose noise bank is the concatenation of the seeds'
+banks (:attr:`hccbench.suites.SuiteEntry.pool_seeds`: common random numbers, every variant sees the same runs),
+evaluated with the linear model too (:attr:`~hccbench.suites.SuiteEntry.linear_model`). Per cell and task the
+store then holds (:mod:`hccbench.metrics`, :mod:`hccbench.linear_model`):
 
 * the promise-kept ratio ``λ_max(Σ̂_{i,N}, Σ^d_i)`` of the nonlinear Monte-Carlo (all seeds pooled) with its 95 %
-  percentile-bootstrap interval (:mod:`hccbench.metrics`), and per seed;
-* the same ratio for the *linear* model: exact (``pred``, from the policy's predictions) and by Monte-Carlo on
-  the linear model (S-2) with the linearised task outputs (S-3) along the variant's own linearisation and the
-  same noise (interval shown);
-* the empirical chance level ``min_τ P̂(‖x_{i,τ} − μ̂_{i,τ}‖ ≤ ε_i)`` on the nonlinear plant over the stages the
-  variant constrains (``1..N−1``, or ``1..N`` with a terminal chance constraint) with its Clopper-Pearson
-  interval, and over ``1..N``;
-* the hierarchy-violation fraction ``HV_frac`` (docs/method.md 7) against plain ``hcc``'s (the paper's, same horizon);
-* the preparation (solve) time and the extra time over the variant's base formulation.
+  percentile-bootstrap interval, and per seed (``<task>.promise_seeds``);
+* the same ratio for the *linear* model: exact (``pred_promise``, from the policy's predictions) and by
+  Monte-Carlo on the linear model (S-2) with the linearised task outputs (S-3) along the variant's own
+  linearisation and the same noise (``<task>.lin_promise``);
+* the per-stage chance levels ``P̂(‖x_{i,τ} − μ̂_{i,τ}‖ ≤ ε_i)``, the hierarchy-violation fractions ``HV_frac``
+  (docs/method.md §7) and the preparation time.
+
+The report derives from them the chance level over the stages the variant constrains (``1..N−1``, or ``1..N``
+with a terminal chance constraint) with its Clopper-Pearson interval, ``HV_frac`` against plain ``hcc``'s and
+the extra time over the variant's base formulation.
 
 The iteration of ``hcc-iter`` uses its own noise bank (:data:`hccbench.iteration.ITERATION_SEED`), never an
-evaluation bank. The history formulation (``hcc``) runs at ``N = 10`` on the arm stacks (its O(N²) SDP at the
-stacks' ``N = 30`` takes minutes per solve and is infeasible or diverges there, see the README); every other
-variant runs at the stack's own horizon too.
+evaluation bank. The history formulation runs at ``N = 10`` on the arm stacks (its O(N²) SDP at the stacks'
+``N = 30`` takes minutes per solve and is infeasible or diverges there); every other variant runs at the
+stack's own horizon too. Plain ``hcc`` is solved through the same code as iteration 0 of ``hcc-iter``
+(``hcc-iter`` with ``iterations = 1``: nothing iterated), so its numbers are the base of every corrected variant.
 """
 
 from __future__ import annotations
 
 import argparse
-import json
 import math
-import platform
-import subprocess
 import sys
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from hccbench.controller import Policy
-from hccbench.metrics import clopper_pearson, largest_generalized_eig, run_metrics, unbiased_covariance
-from hccbench.results import ControllerRun
-from hccbench.scenario import Scenario, build_scenario
-from hccbench.sim import BatchPolicy, NoiseBank, Plant, Rollouts, linearize, psd_factor, rollout
+from hccbench.document import Block, from_template, load_template, render_markdown, text_blocks
+from hccbench.errors import EXIT_USAGE, UsageError
+from hccbench.fmt import MISSING, interval, number
+from hccbench.iteration import ITERATION_SEED
+from hccbench.jsonable import dumps
+from hccbench.metrics import CI_LEVEL, clopper_pearson
+from hccbench.provenance import dirty_banner, git_state, require_clean
+from hccbench.suites import ControllerSpec, Suite, SuiteEntry
 from hccbench.taskfile import resolve_task
 
-LEVEL = 0.95
-N_BOOT = 1000
+PROG = "python -m hccbench.promise"
+TEMPLATE = "promise"
+SOLVER = "clarabel"
+DEFAULT_STORE = "runs/promise"
+DEFAULT_OUT = "reports/promise"
+DEFAULT_SEEDS = (0, 1)
+DEFAULT_SAMPLES = 1000
+MIN_SAMPLES = 10
 
 
 # ================================================================================================ variants
@@ -55,9 +72,9 @@ class Variant:
     """One HCC variant of the report.
 
     Attributes:
-        key: Short identifier (CLI ``--variants``, JSON).
-        label: Table label.
-        controller: ``hcc``, ``hcc-sf``, ``hcc-fast`` or ``hcc-iter``.
+        key: Short identifier (``--variants``, JSON).
+        label: Table label, and the cell label in the store (it seeds the cell's bootstrap streams).
+        controller: Registered controller (``hcc-sf``, ``hcc-fast`` or ``hcc-iter``).
         settings: Controller settings.
         family: ``"history"`` (solves the history-feedback SDP) or ``"state"`` (per-stage formulation).
         base: Key of the variant whose solve this one extends (extra time is measured against it).
@@ -72,14 +89,27 @@ class Variant:
     base: str
     note: str
 
+    @property
+    def spec(self) -> ControllerSpec:
+        """The suite's controller spec of this variant (labelled, on :data:`SOLVER`)."""
+        return ControllerSpec(self.controller, dict(self.settings), (SOLVER,), self.label)
 
-_H = {"null_level": 0.0, "terminal_chance": "stack"}  # history bases: no null level, the stack's chance stages
+    @property
+    def iterated(self) -> bool:
+        """Whether the variant iterates (``hcc-iter`` with more than one solve)."""
+        return self.controller == "hcc-iter" and self.settings.get("iterations", 4) != 1
+
+
+# history bases: no null level, the stack's chance stages
+_H: dict[str, Any] = {"null_level": 0.0, "terminal_chance": "stack"}
+# plain hcc: the history SDP of iteration 0 of hcc-iter, nothing iterated
+_PLAIN: dict[str, Any] = {"base": "hcc", "iterations": 1, **_H}
 VARIANTS: tuple[Variant, ...] = (
     Variant(
         "hcc",
         "hcc (reconstruction)",
-        "hcc",
-        {"execution": "reconstruction"},
+        "hcc-iter",
+        {**_PLAIN, "execution": "reconstruction"},
         "history",
         "hcc",
         "the paper's HCC: history feedback, noise hierarchy, disturbance reconstruction (P-38)",
@@ -87,11 +117,11 @@ VARIANTS: tuple[Variant, ...] = (
     Variant(
         "hcc-markov",
         "hcc (markov)",
-        "hcc",
-        {"execution": "markov"},
+        "hcc-iter",
+        {**_PLAIN, "execution": "markov"},
         "history",
         "hcc",
-        "the same SDP solution executed as Markov state feedback (docs/method.md 5)",
+        "the same SDP solution executed as Markov state feedback (docs/method.md §5)",
     ),
     Variant(
         "hcc-sf",
@@ -100,7 +130,7 @@ VARIANTS: tuple[Variant, ...] = (
         {"hierarchy": "state"},
         "state",
         "hcc-sf",
-        "per-stage covariance SDP, state-feedback hierarchy (docs/method.md 11)",
+        "per-stage covariance SDP, state-feedback hierarchy (docs/method.md §11)",
     ),
     Variant(
         "hcc-fast",
@@ -118,7 +148,7 @@ VARIANTS: tuple[Variant, ...] = (
         {"base": "hcc", "execution": "reconstruction", "correction": "none", "tol": 0.0, "iterations": 3, **_H},
         "history",
         "hcc",
-        "docs/method.md 5's iterative covariance steering: re-linearise about the closed-loop mean",
+        "docs/method.md §5's iterative covariance steering: re-linearise about the closed-loop mean",
     ),
     Variant(
         "iter-hcc",
@@ -185,6 +215,7 @@ VARIANTS: tuple[Variant, ...] = (
     ),
 )
 VARIANT_BY_KEY = {v.key: v for v in VARIANTS}
+VARIANT_BY_LABEL = {v.label: v for v in VARIANTS}
 DEFAULT_VARIANT = "hcc-iter"
 PLAIN_HCC = "hcc"
 
@@ -199,278 +230,179 @@ SCENARIOS: dict[str, dict[str, tuple[int, ...]]] = {
 }
 
 
-# ================================================================================================ linear model
-def linear_rollout(
-    plant: Plant, policy: BatchPolicy, X_lin: np.ndarray, U_lin: np.ndarray, X0: np.ndarray, bank: NoiseBank
-) -> Rollouts:
-    """Run a batch policy on the linear model (S-2) along ``(X_lin, U_lin)`` with the bank's noise.
+# ================================================================================================ the suite
+def _check_names(kind: str, names: Sequence[str], valid: Sequence[str]) -> None:
+    for n in names:
+        if n not in valid:
+            raise UsageError(f"unknown {kind} '{n}' (valid: {', '.join(valid)})")
 
-    ``x_{k+1} = x̄_{k+1} + A_k (x_k − x̄_k) + B_k (u_k − ū_k) + C w_k`` with the exact Jacobians of the
-    discrete map (:func:`hccbench.sim.linearize`); the policy's ``observe`` sees the linear states.
+
+def promise_suite(
+    scenarios: Sequence[str] | None = None,
+    variants: Sequence[str] | None = None,
+    seeds: Sequence[int] = DEFAULT_SEEDS,
+    samples: int = DEFAULT_SAMPLES,
+) -> Suite:
+    """The ``promise`` suite: one pooled-seed comparison per (scenario, horizon) with its variants.
+
+    Args:
+        scenarios: Scenario names (keys of :data:`SCENARIOS`; None: all).
+        variants: Variant keys (None: all), in :data:`VARIANTS` order whatever the order given.
+        seeds: Evaluation seeds, pooled into one bank per comparison.
+        samples: Monte-Carlo runs per seed.
+
+    Raises:
+        UsageError: An unknown scenario or variant, no seed, or fewer than :data:`MIN_SAMPLES` runs.
     """
-    A, B = linearize(plant, X_lin, U_lin)
-    S, n2 = X0.shape
-    N = U_lin.shape[0]
-    X = np.empty((S, N + 1, n2))
-    U = np.zeros((S, N, n2 // 2))
-    X[:, 0] = X0
-    Wh = psd_factor(plant.W)
-    C = plant.C
-    policy.reset(X0.copy())
-    for k in range(N):
-        Uk = np.asarray(policy.act(k, X[:, k]), dtype=float)
-        U[:, k] = Uk
-        w = bank.xi[:, k, : Wh.shape[1]] @ Wh.T
-        Xn = X_lin[k + 1] + (X[:, k] - X_lin[k]) @ A[k].T + (Uk - U_lin[k]) @ B[k].T + w @ C.T
-        policy.observe(k, X[:, k], Uk, Xn)
-        X[:, k + 1] = Xn
-    return Rollouts(X, U, np.zeros(S, dtype=bool), np.zeros((S, N), dtype=int))
-
-
-def linear_task_states(sc: Scenario, X_lin: np.ndarray, X: np.ndarray) -> list[np.ndarray]:
-    """Linearised task states ``h_i(x̄_τ) + G_{i,τ} (x_τ − x̄_τ)`` (S-3) of states ``X`` (S, N+1, 2n).
-
-    The task outputs of the linear model: with the true ``g_i`` instead, the curvature of the task maps would
-    enter the "linear" column (measured: 3.5x the bound on the Panda's end effector, whose joint spread the
-    linear optimum leaves large in directions the linearised output does not see).
-    """
-    from hccbench.hcc.build import task_output_maps
-
-    out = []
-    for tk in sc.stack.tasks:
-        G, h, _ = task_output_maps(sc.robot, X_lin, tk.map)
-        out.append(h[None] + np.einsum("tij,stj->sti", G, X - X_lin[None]))
-    return out
-
-
-def policy_linearisation(policy: BatchPolicy) -> tuple[np.ndarray, np.ndarray]:
-    """The linearisation trajectory a policy was built on (``HistoryPolicy.model`` or ``X_ref/U_ref``)."""
-    model = getattr(policy, "model", None)
-    if model is not None and hasattr(model, "x_ref"):
-        return np.asarray(model.x_ref), np.asarray(model.u_ref)
-    return np.asarray(policy.X_ref), np.asarray(policy.U_ref)  # type: ignore[attr-defined]
-
-
-def _concat(ros: list[Rollouts]) -> Rollouts:
-    return Rollouts(
-        np.concatenate([r.X for r in ros]),
-        np.concatenate([r.U for r in ros]),
-        np.concatenate([r.diverged for r in ros]),
-        np.concatenate([r.clipped for r in ros]),
+    scen = list(SCENARIOS) if scenarios is None else list(scenarios)
+    keys = list(VARIANT_BY_KEY) if variants is None else list(variants)
+    _check_names("scenario", scen, list(SCENARIOS))
+    _check_names("variant", keys, list(VARIANT_BY_KEY))
+    if not seeds:
+        raise UsageError("the promise suite needs at least one seed")
+    if samples < MIN_SAMPLES:
+        raise UsageError(f"samples must be >= {MIN_SAMPLES}, got {samples}")
+    chosen = [v for v in VARIANTS if v.key in keys]
+    entries = []
+    for name in scen:
+        fam = SCENARIOS[name]
+        own = int(resolve_task(name).horizon)
+        for N in sorted({n for hs in fam.values() for n in hs}):
+            specs = tuple(v.spec for v in chosen if N in fam[v.family])
+            if not specs:
+                continue
+            entries.append(
+                SuiteEntry(
+                    name,
+                    specs,
+                    horizon=None if N == own else N,
+                    samples=int(samples),
+                    seeds=tuple(int(s) for s in seeds),
+                    pool_seeds=True,
+                    linear_model=True,
+                )
+            )
+    if not entries:
+        raise UsageError(f"no cells: no variant among {', '.join(keys)} runs on {', '.join(scen)}")
+    return Suite(
+        "promise",
+        "every HCC variant's linear-model promise against the nonlinear Monte-Carlo, seeds pooled (reports/promise)",
+        tuple(entries),
+        tuple(v.spec for v in chosen if v.family == "state"),
     )
 
 
-# ================================================================================================ one cell
-def prepare_variant(sc: Scenario, v: Variant, memo: dict[str, Any]) -> tuple[Policy, float]:
-    """Prepare a variant's policy (plain ``hcc`` through the same solve as iteration 0 of ``hcc-iter``)."""
-    from hccbench.conic import make_solver
-
-    solver = make_solver("clarabel")
-    t0 = time.perf_counter()
-    if v.controller == "hcc":
-        from hccbench import iteration as it
-
-        s = it.IterSettings(
-            base="hcc", execution=v.settings["execution"], null_level=0.0, terminal_chance="stack"
-        ).check()
-        eps, _, _ = it.base_radii(sc)
-        bounds = [np.asarray(t.sigma_d, dtype=float) for t in sc.stack.tasks]
-        sol = it.solve_base(sc, sc.X_ref, sc.U_ref, bounds, eps, sc.terminal_targets(), solver, s, None, memo)
-        info = {"solve_time": sol.solve_time, "cached": sol.cached, **sol.info}
-        pol = Policy(sol.policy, sol.status, dict(sol.predictions), info, sol.message)
-        return pol, sol.solve_time
-    from hccbench import registry
-
-    ctrl = registry.load("controllers", v.controller)(**v.settings)
-    if v.controller == "hcc-iter":
-        ctrl.memo = memo  # type: ignore[attr-defined]
-    pol = ctrl.prepare(sc, solver)
-    return pol, time.perf_counter() - t0
+# ================================================================================================ store -> data
+def _chance_row(metr: dict[str, Any], t: str, stages: list[int]) -> tuple[Any, Any, Any]:
+    """Min chance level over the constrained stages, its Clopper-Pearson interval and the stage."""
+    ch = metr.get(f"{t}.chance") or []
+    used = int(metr.get("used") or 0)
+    con = [ch[s - 1] for s in stages if s - 1 < len(ch) and ch[s - 1] is not None]
+    if not con:
+        return None, None, None
+    cmin = min(con)
+    cp = clopper_pearson(int(round(cmin * used)), used, CI_LEVEL) if used else None
+    return cmin, None if cp is None else [float(cp[0]), float(cp[1])], stages[int(np.argmin(con))]
 
 
-def _task_row(
-    sc: Scenario, metr: dict[str, Any], lin: dict[str, Any] | None, per_seed: list[dict[str, float]], stages: list[int]
-) -> dict[str, Any]:
+def _task_rows(cell: dict[str, Any], stages: list[int]) -> dict[str, Any]:
+    metr = cell["metrics"]
     rows = {}
-    for tk in sc.stack.tasks:
-        t = tk.name
-        ch = metr.get(f"{t}.chance") or []
-        used = int(metr.get("used") or 0)
-        con = [ch[s - 1] for s in stages if s - 1 < len(ch)]
-        cmin = min(con) if con else None
-        cp = clopper_pearson(int(round(cmin * used)), used, LEVEL) if cmin is not None and used else None
+    for tk in cell["config"]["stack"]["tasks"]:
+        t = tk["name"]
+        cmin, cci, cst = _chance_row(metr, t, stages)
         rows[t] = {
             "promise": metr.get(f"{t}.promise"),
             "promise_ci": metr.get(f"{t}.promise.ci"),
-            "promise_seeds": [p.get(t) for p in per_seed],
+            "promise_seeds": metr.get(f"{t}.promise_seeds") or [metr.get(f"{t}.promise")],
             "pred_promise": metr.get(f"{t}.pred_promise"),
-            "lin_promise": None if lin is None else lin.get(f"{t}.promise"),
-            "lin_promise_ci": None if lin is None else lin.get(f"{t}.promise.ci"),
+            "lin_promise": metr.get(f"{t}.lin_promise"),
+            "lin_promise_ci": metr.get(f"{t}.lin_promise.ci"),
             "chance_constrained": cmin,
-            "chance_constrained_ci": None if cp is None else [float(cp[0]), float(cp[1])],
-            "chance_constrained_stage": stages[int(np.argmin(con))] if con else None,
+            "chance_constrained_ci": cci,
+            "chance_constrained_stage": cst,
             "chance_all": metr.get(f"{t}.chance_min"),
             "chance_all_stage": metr.get(f"{t}.chance_min_stage"),
-            "eta": float(tk.eta),
+            "eta": float(tk["eta"]),
             "l2_target": metr.get(f"{t}.l2_target"),
             "e_mean": metr.get(f"{t}.e_mean"),
         }
     return rows
 
 
-def run_cell(
-    name: str, N: int, v: Variant, seeds: list[int], samples: int, memo: dict[str, Any], sc: Scenario
-) -> dict[str, Any]:
-    """Prepare one variant on one scenario and evaluate it on every seed's bank (nonlinear and linear)."""
-    t0 = time.perf_counter()
-    pol, prep = prepare_variant(sc, v, memo)
+def cell_data(cell: dict[str, Any]) -> dict[str, Any]:
+    """One stored cell of the promise suite in the report's form (the schema of ``promise.json``)."""
+    v = VARIANT_BY_LABEL[cell["label"]]
+    N = int(cell["horizon"])
+    info = cell.get("info") or {}
     out: dict[str, Any] = {
-        "scenario": name,
+        "scenario": cell["task"],
         "N": N,
         "variant": v.key,
-        "status": pol.status,
-        "message": pol.message,
-        "prepare_time": prep,
+        "status": cell["status"],
+        "message": cell.get("error") or "",
+        "prepare_time": float(cell.get("prepare_time") or 0.0),
     }
-    info = pol.info or {}
     if v.controller == "hcc-iter":  # the iteration's diagnostics (hccbench.controllers.hcc_iter)
-        info = pol.report.details.get("iteration", {}) if pol.report is not None else {}
-        out["iterations"] = info.get("iterations")
-        out["chosen"] = info.get("chosen")
-        out["stop"] = info.get("stop")
-        out["promise_per_iteration"] = info.get("promise_per_iteration")
-        out["solve_times"] = info.get("solve_times")
-        out["cached"] = [any(a.get("cached") for a in it.get("attempts", [])) for it in info.get("iterates", [])]
-        out["terminal_chance"] = info.get("terminal_chance")
-        out["iter_time"] = info.get("time")
-        out["bounds"] = [it.get("bounds") for it in info.get("iterates", [])]
-        out["iterates"] = info.get("iterates")
+        it = (info.get("details") or {}).get("iteration") or {}
+        out["iterations"] = it.get("iterations")
+        out["chosen"] = it.get("chosen")
+        out["stop"] = it.get("stop")
+        out["promise_per_iteration"] = it.get("promise_per_iteration")
+        out["solve_times"] = it.get("solve_times")
+        out["cached"] = [any(a.get("cached") for a in x.get("attempts", [])) for x in it.get("iterates", [])]
+        out["terminal_chance"] = it.get("terminal_chance")
+        out["iter_time"] = it.get("time")
+        out["bounds"] = [x.get("bounds") for x in it.get("iterates", [])]
+        out["iterates"] = it.get("iterates")
     else:
-        out["solve_times"] = [prep]
+        hcc = (cell.get("config") or {}).get("stack", {}).get("hcc") or {}
+        out["solve_times"] = [out["prepare_time"]]
         out["cached"] = [bool(info.get("cached", False))]
-        out["terminal_chance"] = bool(sc.stack.hcc.get("terminal_chance", False))
-    if pol.status != "ok" or pol.policy is None:
-        out["time"] = time.perf_counter() - t0
+        out["terminal_chance"] = bool(hcc.get("terminal_chance", False))
+    out["time"] = float(cell.get("wall_time") or 0.0)
+    if cell["status"] != "ok":
         return out
+    metr = cell["metrics"]
     stages = list(range(1, N)) + ([N] if out["terminal_chance"] else [])
-    ros, lros, per_seed = [], [], []
-    Xl, Ul = policy_linearisation(pol.policy)
-    for seed in seeds:
-        bank = sc.bank(seed, samples)
-        X0 = sc.initial_states(bank)
-        ro = rollout(sc.plant, pol.policy, X0, bank, sc.N, sc.torque_limit)
-        ros.append(ro)
-        lros.append(linear_rollout(sc.plant, pol.policy, Xl, Ul, X0, bank))
-        keep = ~ro.diverged
-        ts = sc.task_states(ro.X[keep])
-        per_seed.append(
-            {
-                tk.name: (
-                    float(largest_generalized_eig(unbiased_covariance(ts[i][:, -1, : tk.dim]), tk.sigma_d))
-                    if keep.sum() >= 2
-                    else None
-                )
-                for i, tk in enumerate(sc.stack.tasks)
-            }
-        )
-    ro_all, lro_all = _concat(ros), _concat(lros)
-    run = ControllerRun(v.label, v.controller, "clarabel", "ok", rollouts=ro_all, predictions=dict(pol.predictions))
-    run.task_states = sc.task_states(ro_all.X)
-    metr = run_metrics(sc, run, n_boot=N_BOOT, seed=0)
-    lrun = ControllerRun(v.label + " (linear)", v.controller, "clarabel", "ok", rollouts=lro_all)
-    lrun.task_states = linear_task_states(sc, Xl, lro_all.X)
-    lin = run_metrics(sc, lrun, n_boot=N_BOOT, seed=0)
     out["samples"] = int(metr["samples"])
     out["diverged"] = int(metr["diverged"])
-    out["tasks"] = _task_row(sc, metr, lin, per_seed, stages)
+    out["tasks"] = _task_rows(cell, stages)
     out["hv"] = {
         k[len("hv_frac.") :]: {"frac": metr[k], "ci": metr.get(k + ".ci")}
         for k in metr
         if k.startswith("hv_frac.") and not k.endswith((".ci", ".ci_method"))
     }
-    out["time"] = time.perf_counter() - t0
     return out
 
 
-# ================================================================================================ campaign
-def cells(scenarios: list[str], variants: list[str]) -> list[tuple[str, int, Variant]]:
-    """Every (scenario, horizon, variant) of the report, in order."""
-    out = []
-    for name in scenarios:
-        fam = SCENARIOS[name]
-        horizons = sorted({N for hs in fam.values() for N in hs})
-        for N in horizons:
-            for key in variants:
-                v = VARIANT_BY_KEY[key]
-                if N in fam[v.family]:
-                    out.append((name, N, v))
-    return out
+def _pool_of(cell: dict[str, Any]) -> tuple[int, ...]:
+    return tuple((cell.get("config") or {}).get("pool") or [cell["seed"]])
 
 
-def _load(path: Path) -> dict[str, Any]:
-    if path.exists():
-        return json.loads(path.read_text())
-    return {"cells": []}
+def collect(cells: Sequence[dict[str, Any]], suite: Suite) -> dict[str, Any]:
+    """The report's data from the store's cells: for every cell of the suite the latest stored one.
 
-
-def _save(path: Path, data: dict[str, Any]) -> None:
-    tmp = path.with_suffix(".tmp")
-    tmp.write_text(json.dumps(data, indent=1, default=_jsonable))
-    tmp.replace(path)
-
-
-def _jsonable(x: Any) -> Any:
-    if isinstance(x, np.ndarray):
-        return x.tolist()
-    if isinstance(x, np.generic):
-        return x.item()
-    return str(x)
-
-
-def run_campaign(
-    scenarios: list[str], variants: list[str], seeds: list[int], samples: int, out: Path, resume: bool = True
-) -> dict[str, Any]:
-    """Run (or resume) every cell; the JSON is rewritten after each cell."""
-    out.mkdir(parents=True, exist_ok=True)
-    path = out / "promise.json"
-    data = _load(path) if resume else {"cells": []}
-    data.setdefault("cells", [])
-    data["seeds"], data["samples"] = seeds, samples
-    done = {(c["scenario"], c["N"], c["variant"]) for c in data["cells"]}
-    memos: dict[tuple[str, int], dict[str, Any]] = {}
-    scs: dict[tuple[str, int], Scenario] = {}
-    for name, N, v in cells(scenarios, variants):
-        if (name, N, v.key) in done:
-            continue
-        key = (name, N)
-        if key not in scs:
-            scs[key] = build_scenario(resolve_task(name).with_overrides(horizon=N))
-        print(f"[promise] {name} N={N} {v.key} ...", flush=True)
-        cell = run_cell(name, N, v, seeds, samples, memos.setdefault(key, {}), scs[key])
-        worst = max((r["promise"] or math.inf) for r in cell.get("tasks", {"-": {"promise": None}}).values())
-        print(f"[promise]   {cell['status']} worst ratio {worst:.3g}, {cell['time']:.0f} s", flush=True)
-        data["cells"].append(cell)
-        _save(path, data)
-    return data
+    A cell matches a suite entry by task, horizon, label, pooled seeds and runs per seed; cells of the store
+    that belong to no entry (other seeds, sample sizes, variants) are left out.
+    """
+    latest: dict[tuple[str, int, str, tuple[int, ...], int], dict[str, Any]] = {}
+    for c in cells:
+        k = (c["task"], int(c["horizon"]), c["label"], _pool_of(c), int(c["samples"]))
+        if k not in latest or float(c.get("finished_at") or 0.0) >= float(latest[k].get("finished_at") or 0.0):
+            latest[k] = c
+    out, seeds, samples = [], [], 0
+    for e in suite.entries:
+        N = e.horizon or int(resolve_task(e.task).horizon)
+        seeds, samples = list(e.seeds), e.samples
+        for spec in e.controllers:
+            c = latest.get((e.task, N, spec.label, tuple(e.seeds), e.samples))
+            if c is not None:
+                out.append(cell_data(c))
+    return {"cells": out, "seeds": seeds, "samples": samples}
 
 
 # ================================================================================================ report
-def _fmt(x: Any, nd: int = 3) -> str:
-    if x is None:
-        return "–"
-    if isinstance(x, float) and not math.isfinite(x):
-        return "inf"
-    if isinstance(x, float):
-        return f"{x:.{nd}g}"
-    return str(x)
-
-
-def _ci(ci: Any, nd: int = 3) -> str:
-    if not ci:
-        return "–"
-    return f"[{_fmt(ci[0], nd)}, {_fmt(ci[1], nd)}]"
-
-
 def _cell(data: dict[str, Any], name: str, N: int, key: str) -> dict[str, Any] | None:
     for c in data["cells"]:
         if c["scenario"] == name and c["N"] == N and c["variant"] == key:
@@ -595,84 +527,41 @@ def _hv_line(data: dict[str, Any], c: dict[str, Any]) -> str:
         if plain is not None and plain.get("status") == "ok":
             ref = plain["hv"].get(pair, {}).get("frac")
         mark = _hv_mark(hv, ref)
-        parts.append(f"{pair}: {_fmt(hv['frac'])} {_ci(hv['ci'])} (hcc {_fmt(ref)}){mark}")
+        parts.append(f"{pair}: {number(hv['frac'])} {interval(hv['ci'])} (hcc {number(ref)}){mark}")
     return "<br>".join(parts) if parts else "–"
 
 
-def render_readme(data: dict[str, Any], out: Path, command: str) -> str:
-    """The README of the report (every number from ``data``)."""
-    L: list[str] = []
-    seeds, samples = data.get("seeds", []), data.get("samples")
-    L.append("# Does HCC keep its covariance promise on the nonlinear robot? (issue 9)\n")
-    L.append(
-        "Generated by `hccbench.promise` — do not edit by hand; every number is computed from `promise.json` "
-        "(written by the same command). Derivations and the choice of the default: `docs/promise.md`.\n"
-    )
-    L.append("| | |\n|---|---|")
-    L.append(f"| command | `{command}` |")
-    L.append(f"| Monte-Carlo runs | {samples} per seed and variant, seeds {seeds} (pooled: {samples * len(seeds)}) |")
-    L.append("| noise banks | common random numbers: one bank per seed shared by every variant of a scenario |")
-    L.append(
-        "| hcc-iter's own bank | seed 7919000, 1000 runs (never an evaluation bank: no optimising on the "
-        "evaluation samples) |"
-    )
-    L.append("| SDP back-end | `clarabel` |")
-    L.append(f"| git commit | `{data.get('commit', '?')}` |")
-    L.append(f"| machine | {data.get('machine', '?')} (2 cores shared with other jobs: times are noisy) |")
-    L.append(f"| wall time of the campaign | {_fmt(data.get('wall_time'), 4)} s |")
-    L.append(
-        "| intervals | 95 %: promise ratios percentile bootstrap over runs (1000 resamples); chance levels "
-        "Clopper-Pearson; HV_frac Clopper-Pearson |\n"
-    )
-    L.append("## Which guarantee holds on which model\n")
-    L.append(
-        "* **Linear model (S-2) along the linearisation trajectory — guaranteed.** Every HCC variant's SDP "
-        "constrains the *linearised* terminal task covariance `G Σ_N Gᵀ ⪯ Σ^d` and the chance constraints "
-        "`λ_max(Cov x_τ) ≤ c` on that model: the column *linear* (exact prediction and Monte-Carlo on the "
-        "linear model with the same noise) is ≤ 1 up to Monte-Carlo noise for every variant, including the "
-        "ones that miss on the robot (a sample λ_max is biased upward where several directions sit at the bound: "
-        "1.046 on average for a 3-D covariance exactly at its bound with 2000 runs, the 1.03-1.05 of some arm "
-        "rows; the percentile bootstrap does not remove that bias).\n"
-        "* **Nonlinear plant — not guaranteed by any variant.** The column *nonlinear* is what the robot does. "
-        "`hcc-iter` makes it hold *empirically*: it measures the model error on its own noise bank and "
-        "tightens the linear-model bounds until the nonlinear ratio is below 0.95 there, then the evaluation "
-        "banks (other seeds) check it. This is a calibration, not a proof: it holds for the noise model, "
-        "initial spread and horizon it was calibrated on.\n"
-        "* **Chance constraints**: imposed on stages 1..N−1 (docs/method.md 8.1), and at N too where a variant "
-        "solves with `terminal_chance` (column *chance stages*); the level over 1..N is shown separately, "
-        "the terminal velocities are otherwise free.\n"
-    )
-    # --- targets
-    L.append("## Targets\n")
-    tg = targets(data)
-    L.append(
-        "Default variant at every stack's own horizon (ratio ≤ 1.1, chance level over the constrained stages ≥ "
-        "η − ½ CI width), and the paper's history-feedback `hcc` with the promise correction on the DIPC paper "
-        "scenario (ratio ≤ 1.5). *plain hcc* = the paper's `hcc` on the same scenario and horizon.\n"
-    )
-    L.append(
-        "| scenario | N | variant | task | nonlinear ratio | 95 % CI | limit | met | plain hcc | chance (constrained) "
-        "| η − ½CI | met | diverged runs |"
-    )
-    L.append("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
-    for r in tg:
-        L.append(
-            f"| {r['scenario']} | {r['N']} | {VARIANT_BY_KEY[r['variant']].label} | {r['task']} | "
-            f"{_fmt(r['promise'])} | {_ci(r['promise_ci'])} | {r['limit']} | {'✓' if r['promise_ok'] else '✗'} | "
-            f"{_fmt(r['plain'])} | {_fmt(r['chance'], 4)} | {_fmt(r['eta_minus_half'], 4)} | "
-            f"{'✓' if r['chance_ok'] else '✗'} | {r['diverged']} |"
+def _mark(ok: bool) -> str:
+    return "✓" if ok else "✗"
+
+
+def targets_rows(data: dict[str, Any]) -> list[list[str]]:
+    """The rows of the targets table (:func:`targets`)."""
+    rows = []
+    for r in targets(data):
+        rows.append(
+            [
+                r["scenario"],
+                str(r["N"]),
+                VARIANT_BY_KEY[r["variant"]].label,
+                r["task"],
+                number(r["promise"]),
+                interval(r["promise_ci"]),
+                number(r["limit"]),
+                _mark(r["promise_ok"]),
+                number(r["plain"]),
+                number(r["chance"], 4),
+                number(r["eta_minus_half"], 4),
+                _mark(r["chance_ok"]),
+                r.get("diverged", MISSING),
+            ]
         )
-    L.append("")
-    L.append("### Hierarchy: HV_frac of the default against plain hcc's\n")
-    L.append(
-        "✓ = not worse; ≈ = worse but plain hcc's value lies inside the default's 95 % interval; ✗ = worse. Plain "
-        "`hcc` runs at N = 10 on the arm stacks only (at their N = 30 its SDP is infeasible or its runs diverge), "
-        "so the N = 30 arm rows compare with nothing.\n"
-    )
-    L.append(
-        "| scenario | N | pair | default | 95 % CI | plain hcc | 95 % CI | | plain hcc-fast (the default's base) |"
-    )
-    L.append("|---|---|---|---|---|---|---|---|---|")
+    return rows
+
+
+def hv_rows(data: dict[str, Any]) -> list[list[str]]:
+    """HV_frac of the default variant against plain hcc's and its base's, per scenario and pair."""
+    rows = []
     for c in data["cells"]:
         if c["variant"] != DEFAULT_VARIANT or c.get("status") != "ok":
             continue
@@ -682,124 +571,235 @@ def render_readme(data: dict[str, Any], out: Path, command: str) -> str:
             ph = plain["hv"].get(pair) if plain is not None and plain.get("status") == "ok" else None
             bh = basec["hv"].get(pair) if basec is not None and basec.get("status") == "ok" else None
             ref = None if ph is None else ph["frac"]
-            L.append(
-                f"| {c['scenario']} | {c['N']} | {pair} | {_fmt(hv['frac'])} | {_ci(hv['ci'])} | {_fmt(ref)} | "
-                f"{_ci(None if ph is None else ph['ci'])} | {_hv_mark(hv, ref)} | "
-                f"{_fmt(None if bh is None else bh['frac'])}{_hv_mark(hv, None if bh is None else bh['frac'])} |"
+            bref = None if bh is None else bh["frac"]
+            rows.append(
+                [
+                    c["scenario"],
+                    str(c["N"]),
+                    pair,
+                    number(hv["frac"]),
+                    interval(hv["ci"]),
+                    number(ref),
+                    interval(None if ph is None else ph["ci"]),
+                    _hv_mark(hv, ref).strip(),
+                    (number(bref) + _hv_mark(hv, bref)).strip(),
+                ]
             )
-    L.append("")
-    L.append("### Extra solve time\n")
-    L.append(
-        "Preparation time (s) of a variant as if run alone (all its solves, including one shared with another "
-        "variant through the campaign's memo, and for hcc-iter its Monte-Carlo batches on the iteration bank), of "
-        "its base formulation solved once (hcc-iter's own first solve, same run), the difference, the number of "
-        "solve attempts (an infeasible attempt "
-        "at the noise floor is detected in well under a second) and the median time per iterate. One run each on "
-        "a shared 2-core machine: noisy.\n"
-    )
-    L.append(
-        "| scenario | N | variant | base | prepare (s) | base prepare (s) | extra (s) | solves | median solve (s) |"
-    )
-    L.append("|---|---|---|---|---|---|---|---|---|")
+    return rows
+
+
+def _solves(c: dict[str, Any]) -> int:
+    return sum(len(it.get("attempts", [])) for it in (c.get("iterates") or [])) or len(c.get("solve_times") or [])
+
+
+def time_rows(data: dict[str, Any]) -> list[list[str]]:
+    """Preparation and extra time of the default and the corrected history variant."""
+    rows = []
     for c in data["cells"]:
         if c["variant"] not in (DEFAULT_VARIANT, "iter-hcc") or c.get("status") != "ok":
             continue
         v = VARIANT_BY_KEY[c["variant"]]
-        nsol = sum(len(it.get("attempts", [])) for it in (c.get("iterates") or [])) or len(c.get("solve_times") or [])
-        L.append(
-            f"| {c['scenario']} | {c['N']} | {v.label} | {v.base} | {_fmt(standalone_time(c))} | "
-            f"{_fmt(base_time(data, c))} | {_fmt(extra_time(data, c))} | {nsol} | "
-            f"{_fmt(_median(c.get('solve_times') or []))} |"
+        rows.append(
+            [
+                c["scenario"],
+                str(c["N"]),
+                v.label,
+                v.base,
+                number(standalone_time(c)),
+                number(base_time(data, c)),
+                number(extra_time(data, c)),
+                str(_solves(c)),
+                number(_median(c.get("solve_times") or [])),
+            ]
         )
-    L.append("")
-    # --- per scenario tables
-    L.append("## Per scenario, variant and task\n")
-    L.append(
-        "ratio = promise-kept ratio `λ_max(Σ̂_N, Σ^d)` (≤ 1: bound kept), nonlinear Monte-Carlo pooled over the "
-        "seeds with its 95 % interval, then per seed; *pred* = the linear model's exact prediction; *linear MC* = "
-        "Monte-Carlo on the linear model with the same noise. chance = min over the constrained stages of the "
-        "fraction of runs inside the ε-ball (and over 1..N). HV = hierarchy-violation fraction (runs whose "
-        "higher-priority normalised error exceeds the lower one's) with plain `hcc`'s at the same horizon; "
-        "✓ = not worse. Time = preparation (all solves, and for hcc-iter its Monte-Carlo iterations); extra = "
-        "minus the base variant's.\n"
-    )
-    order = [k.key for k in VARIANTS]
-    scen = []
+    return rows
+
+
+def _scenarios(data: dict[str, Any]) -> list[tuple[str, int]]:
+    scen: list[tuple[str, int]] = []
     for c in data["cells"]:
         if (c["scenario"], c["N"]) not in scen:
             scen.append((c["scenario"], c["N"]))
-    for name, N in scen:
-        L.append(f"### {name}, N = {N}\n")
-        L.append(
-            "| variant | task | ratio nonlinear | 95 % CI | per seed | pred | linear MC | 95 % CI | chance stages "
-            "| chance (constrained) | 95 % CI | chance 1..N | HV | iterations | time (s) | extra (s) |"
-        )
-        L.append("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
-        cs = sorted(
-            [c for c in data["cells"] if c["scenario"] == name and c["N"] == N],
-            key=lambda c: order.index(c["variant"]),
-        )
-        for c in cs:
-            lab = VARIANT_BY_KEY[c["variant"]].label
-            if c["status"] != "ok" or "tasks" not in c:
-                msg = (c.get("message") or "").replace("|", "/")[:160]
-                L.append(
-                    f"| {lab} | – | **{c['status']}** | {msg} | | | | | | | | | | | {_fmt(c.get('prepare_time'))} | |"
-                )
-                continue
-            its = c.get("iterations")
-            it_s = "1" if its is None else f"{its} (chose {c.get('chosen')}, {c.get('stop')})"
-            stages = "1..N" if c.get("terminal_chance") else "1..N−1"
-            first = True
-            for t, r in c["tasks"].items():
-                seeds_s = " / ".join(_fmt(p) for p in r["promise_seeds"])
-                div = f" ({c['diverged']} diverged)" if first and c.get("diverged") else ""
-                L.append(
-                    f"| {lab if first else ''}{div} | {t} | {_fmt(r['promise'])} | {_ci(r['promise_ci'])} | "
-                    f"{seeds_s} | "
-                    f"{_fmt(r['pred_promise'])} | {_fmt(r['lin_promise'])} | {_ci(r['lin_promise_ci'])} | "
-                    f"{stages if first else ''} | {_fmt(r['chance_constrained'], 4)} | "
-                    f"{_ci(r['chance_constrained_ci'], 4)} | {_fmt(r['chance_all'], 3)} | "
-                    f"{_hv_line(data, c) if first else ''} | {it_s if first else ''} | "
-                    f"{_fmt(standalone_time(c)) if first else ''} | {_fmt(extra_time(data, c)) if first else ''} |"
-                )
-                first = False
-        L.append("")
-    # --- iterations
-    L.append("## hcc-iter: the iterations\n")
-    L.append(
-        "Promise-kept ratio per task on hcc-iter's own noise bank after each solve (iteration 0 = the base "
-        "formulation), the solve time of each iterate (s; a solve shared with another variant is marked *) and "
-        "the median.\n"
+    return scen
+
+
+SCENARIO_HEADER = [
+    "variant",
+    "task",
+    "ratio nonlinear",
+    "95 % CI",
+    "per seed",
+    "pred",
+    "linear MC",
+    "95 % CI",
+    "chance stages",
+    "chance (constrained)",
+    "95 % CI",
+    "chance 1..N",
+    "HV",
+    "iterations",
+    "time (s)",
+    "extra (s)",
+]
+
+
+def scenario_rows(data: dict[str, Any], name: str, N: int) -> list[list[str]]:
+    """Every variant and task of one scenario and horizon."""
+    order = [k.key for k in VARIANTS]
+    cs = sorted(
+        [c for c in data["cells"] if c["scenario"] == name and c["N"] == N], key=lambda c: order.index(c["variant"])
     )
-    L.append("| scenario | N | variant | ratios per iteration | solve times (s) | median solve (s) |")
-    L.append("|---|---|---|---|---|---|")
+    rows = []
+    for c in cs:
+        v = VARIANT_BY_KEY[c["variant"]]
+        if c["status"] != "ok" or "tasks" not in c:
+            msg = (c.get("message") or "").replace("|", "/")[:160]
+            rows.append([v.label, MISSING, f"**{c['status']}**", msg] + [""] * 10 + [number(c.get("prepare_time")), ""])
+            continue
+        its = c.get("iterations")
+        it_s = "1" if its is None or not v.iterated else f"{its} (chose {c.get('chosen')}, {c.get('stop')})"
+        stages = "1..N" if c.get("terminal_chance") else "1..N−1"
+        first = True
+        for t, r in c["tasks"].items():
+            div = f" ({c['diverged']} diverged)" if first and c.get("diverged") else ""
+            rows.append(
+                [
+                    (v.label if first else "") + div,
+                    t,
+                    number(r["promise"]),
+                    interval(r["promise_ci"]),
+                    " / ".join(number(p) for p in r["promise_seeds"]),
+                    number(r["pred_promise"]),
+                    number(r["lin_promise"]),
+                    interval(r["lin_promise_ci"]),
+                    stages if first else "",
+                    number(r["chance_constrained"], 4),
+                    interval(r["chance_constrained_ci"], 4),
+                    number(r["chance_all"]),
+                    _hv_line(data, c) if first else "",
+                    it_s if first else "",
+                    number(standalone_time(c)) if first else "",
+                    number(extra_time(data, c)) if first else "",
+                ]
+            )
+            first = False
+    return rows
+
+
+def iteration_rows(data: dict[str, Any]) -> list[list[str]]:
+    """Promise-kept ratios on hcc-iter's own bank after each solve, and the solve times."""
+    rows = []
     for c in data["cells"]:
-        if VARIANT_BY_KEY[c["variant"]].controller != "hcc-iter" or not c.get("promise_per_iteration"):
+        v = VARIANT_BY_KEY[c["variant"]]
+        if not v.iterated or not c.get("promise_per_iteration"):
             continue
         rat = " → ".join(
-            "(" + ", ".join(_fmt(x) for x in p) + ")" if p else "failed" for p in c["promise_per_iteration"]
+            "(" + ", ".join(number(x) for x in p) + ")" if p else "failed" for p in c["promise_per_iteration"]
         )
         st = ", ".join(
-            _fmt(t) + ("*" if cached else "")
+            number(t) + ("*" if cached else "")
             for t, cached in zip(c.get("solve_times") or [], c.get("cached") or [], strict=False)
         )
-        L.append(
-            f"| {c['scenario']} | {c['N']} | {VARIANT_BY_KEY[c['variant']].label} | {rat} | {st} | "
-            f"{_fmt(_median(c.get('solve_times') or []))} |"
-        )
-    L.append("")
-    L.append("## Variants\n")
-    L.append("| key | label | controller settings | note |")
-    L.append("|---|---|---|---|")
-    for v in VARIANTS:
-        L.append(f"| `{v.key}` | {v.label} | `{v.controller}` `{json.dumps(v.settings)}` | {v.note} |")
-    L.append("")
-    L.append("![promise-kept ratio per variant and scenario](promise.png)\n")
-    L.append(data.get("notes", ""))
-    text = "\n".join(L) + "\n"
-    (out / "README.md").write_text(text)
-    return text
+        rows.append([c["scenario"], str(c["N"]), v.label, rat, st, number(_median(c.get("solve_times") or []))])
+    return rows
+
+
+def variant_rows() -> list[list[str]]:
+    """The variants: key, label, controller with settings, note."""
+    return [[f"`{v.key}`", v.label, f"`{v.controller}` `{dumps(v.settings, indent=None)}`", v.note] for v in VARIANTS]
+
+
+def _table(header: list[str], rows: list[list[str]]) -> list[Block]:
+    return [Block("table", header, rows)] if rows else [Block("p", "(no cells)")]
+
+
+def build_report(data: dict[str, Any], notes: str = "", env: dict[str, Any] | None = None) -> list[Block]:
+    """The document of ``reports/promise`` (``templates/promise.md`` filled from ``data``).
+
+    Args:
+        data: :func:`collect` output with ``command``, ``commit``, ``dirty``, ``wall_time``.
+        notes: Hand-written Markdown appended at the end (``notes.md`` of the output directory).
+        env: The harness run's provenance (:func:`hccbench.report_sections.environment`), None: left out.
+    """
+    from hccbench.report_sections import provenance_blocks
+
+    seeds, samples = data.get("seeds", []), int(data.get("samples") or 0)
+    fields = {
+        "command": data.get("command", PROG),
+        "samples": samples,
+        "seeds": ", ".join(map(str, seeds)),
+        "pooled": samples * len(seeds),
+        "iteration_seed": ITERATION_SEED,
+        "solver": SOLVER,
+        "commit": data.get("commit", "unknown"),
+        "machine": data.get("machine", "?"),
+        "wall_time": number(data.get("wall_time"), 4),
+        "n_boot": 1000,
+    }
+    per: list[Block] = []
+    for name, N in _scenarios(data):
+        per.append(Block("h", 3, f"{name}, N = {N}"))
+        per.append(Block("table", SCENARIO_HEADER, scenario_rows(data, name, N)))
+    banner = data.get("dirty_banner") or ""
+    blocks = {
+        "dirty": [Block("note", banner.removeprefix("> "))] if banner else [],
+        "targets": _table(
+            [
+                "scenario",
+                "N",
+                "variant",
+                "task",
+                "nonlinear ratio",
+                "95 % CI",
+                "limit",
+                "met",
+                "plain hcc",
+                "chance (constrained)",
+                "η − ½CI",
+                "met",
+                "diverged runs",
+            ],
+            targets_rows(data),
+        ),
+        "hierarchy": _table(
+            [
+                "scenario",
+                "N",
+                "pair",
+                "default",
+                "95 % CI",
+                "plain hcc",
+                "95 % CI",
+                "",
+                "plain hcc-fast (the default's base)",
+            ],
+            hv_rows(data),
+        ),
+        "times": _table(
+            [
+                "scenario",
+                "N",
+                "variant",
+                "base",
+                "prepare (s)",
+                "base prepare (s)",
+                "extra (s)",
+                "solves",
+                "median solve (s)",
+            ],
+            time_rows(data),
+        ),
+        "per_scenario": per or [Block("p", "(no cells)")],
+        "iterations": _table(
+            ["scenario", "N", "variant", "ratios per iteration", "solve times (s)", "median solve (s)"],
+            iteration_rows(data),
+        ),
+        "variants": [Block("table", ["key", "label", "controller settings", "note"], variant_rows())],
+        "plot": [Block("img", "promise.png", "promise-kept ratio per variant and scenario")],
+        "notes": text_blocks(notes) if notes.strip() else [],
+        "provenance": provenance_blocks(env) if env else [],
+    }
+    return from_template(load_template(TEMPLATE), fields, blocks)
 
 
 def plot(data: dict[str, Any], out: Path) -> Path:
@@ -855,58 +855,103 @@ def plot(data: dict[str, Any], out: Path) -> Path:
     return path
 
 
-def _commit() -> str:
+def _wall_time(runs: Sequence[dict[str, Any]]) -> float:
+    """Seconds of every harness invocation that wrote the store (the campaign, resumed or not)."""
+    return float(sum(max(0.0, float(r.get("finished_at") or 0.0) - float(r.get("started_at") or 0.0)) for r in runs))
+
+
+def _harness_args(a: argparse.Namespace) -> argparse.Namespace:
+    """The ``hccbench run`` arguments of the wrapper (the suite object itself is passed beside them)."""
+    from hccbench.cli import build_parser
+
+    argv = ["run", "--suite", "promise", "--out", a.store, "--no-report", "--no-record", "--allow-failures"]
+    if a.jobs is not None:
+        argv += ["--jobs", str(a.jobs)]
+    if a.time_limit is not None:
+        argv += ["--time-limit", str(a.time_limit)]
+    if a.rerun:
+        argv.append("--rerun")
+    if a.quiet:
+        argv.append("--quiet")
+    return build_parser().parse_args(argv)
+
+
+def _csv_ints(text: str, what: str) -> list[int]:
     try:
-        sha = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, check=True)
-        return sha.stdout.strip()
-    except (OSError, subprocess.CalledProcessError):
-        return "?"
+        return [int(s) for s in text.split(",") if s.strip()]
+    except ValueError:
+        raise UsageError(f"{what} must be comma-separated integers, got {text!r}") from None
+
+
+def write_outputs(data: dict[str, Any], out: Path, env: dict[str, Any] | None) -> Path:
+    """Write ``promise.json``, ``README.md`` (from :func:`build_report`) and ``promise.png`` into ``out``."""
+    out.mkdir(parents=True, exist_ok=True)
+    notes_path = out / "notes.md"
+    notes = notes_path.read_text(encoding="utf-8") if notes_path.exists() else ""
+    (out / "promise.json").write_text(dumps(data) + "\n", encoding="utf-8")
+    readme = out / "README.md"
+    readme.write_text(render_markdown(build_report(data, notes, env)), encoding="utf-8")
+    plot(data, out)
+    return readme
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Command line: run (resumable) and render the report."""
-    p = argparse.ArgumentParser(prog="python -m hccbench.promise", description=__doc__.splitlines()[0])
-    p.add_argument("--samples", type=int, default=1000, help="Monte-Carlo runs per seed (default 1000)")
-    p.add_argument("--seeds", default="0,1", help="comma-separated evaluation seeds (default 0,1)")
-    p.add_argument("--out", default="reports/promise", help="output directory")
+    """Command line: run the suite through the harness (resumable) and render the report from the store."""
+    p = argparse.ArgumentParser(prog=PROG, description=(__doc__ or "").splitlines()[0])
+    p.add_argument("--samples", type=int, default=DEFAULT_SAMPLES, help="Monte-Carlo runs per seed (default 1000)")
+    p.add_argument("--seeds", default=",".join(map(str, DEFAULT_SEEDS)), help="evaluation seeds (default 0,1)")
+    p.add_argument("--out", default=DEFAULT_OUT, help=f"report directory (default {DEFAULT_OUT})")
+    p.add_argument("--store", default=DEFAULT_STORE, help=f"results store of the harness (default {DEFAULT_STORE})")
     p.add_argument("--scenarios", default=",".join(SCENARIOS), help="comma-separated scenarios")
     p.add_argument("--variants", default=",".join(VARIANT_BY_KEY), help="comma-separated variant keys")
-    p.add_argument("--fresh", action="store_true", help="ignore the cells already in OUT/promise.json")
-    p.add_argument("--render-only", action="store_true", help="only re-render README.md and the plot")
+    p.add_argument("--jobs", type=int, default=None, help="harness worker processes (default: all cores)")
+    p.add_argument("--time-limit", type=float, default=None, help="seconds per harness job")
+    p.add_argument("--rerun", action="store_true", help="redo the cells already in the store")
+    p.add_argument("--render-only", action="store_true", help="only render the report from the store")
+    p.add_argument("--allow-dirty", action="store_true", help="write the report from a modified work tree")
+    p.add_argument("--quiet", action="store_true", help="no progress output")
     a = p.parse_args(argv)
+    from hccbench import harness
+    from hccbench.store import Store
+
     try:
-        seeds = [int(s) for s in a.seeds.split(",") if s.strip()]
-    except ValueError:
-        p.error(f"--seeds must be comma-separated integers, got {a.seeds!r}")
-    scen = [s for s in a.scenarios.split(",") if s]
-    for s in scen:
-        if s not in SCENARIOS:
-            p.error(f"unknown scenario '{s}' (valid: {', '.join(SCENARIOS)})")
-    var = [v for v in a.variants.split(",") if v]
-    for v in var:
-        if v not in VARIANT_BY_KEY:
-            p.error(f"unknown variant '{v}' (valid: {', '.join(VARIANT_BY_KEY)})")
-    if a.samples < 10:
-        p.error(f"--samples must be >= 10, got {a.samples}")
-    out = Path(a.out)
-    command = "python -m hccbench.promise " + " ".join(argv if argv is not None else sys.argv[1:])
-    t0 = time.perf_counter()
-    if a.render_only:
-        data = _load(out / "promise.json")
-    else:
-        data = run_campaign(scen, var, seeds, a.samples, out, resume=not a.fresh)
-        data["wall_time"] = float(data.get("wall_time", 0.0)) + (time.perf_counter() - t0)
-        data["commit"] = _commit()
-        data["machine"] = platform.processor() or platform.machine()
-        _save(out / "promise.json", data)
-    notes = out / "notes.md"
-    data["notes"] = notes.read_text() if notes.exists() else ""
-    render_readme(data, out, data.get("command", command) if a.render_only else command)
-    if not a.render_only:
-        data["command"] = command
-        data.pop("notes", None)
-        _save(out / "promise.json", data)
-    plot(data, out)
+        state = git_state()
+        require_clean(state, a.allow_dirty, PROG)
+        suite = promise_suite(
+            [s for s in a.scenarios.split(",") if s],
+            [v for v in a.variants.split(",") if v],
+            _csv_ints(a.seeds, "--seeds"),
+            a.samples,
+        )
+        t0 = time.perf_counter()
+        if not a.render_only:
+            code = harness.run_command(_harness_args(a), suite)
+            if code not in (0, 3):
+                return code
+        store = Store.open_readonly(Path(a.store))
+        if store is None:
+            raise UsageError(f"no results store at '{a.store}' (run without --render-only first)")
+        try:
+            cells, runs = store.cells(), store.runs()
+        finally:
+            store.close()
+    except UsageError as exc:
+        print(f"{PROG}: error: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    data = collect(cells, suite)
+    command = PROG + " " + " ".join(argv if argv is not None else sys.argv[1:])
+    env = (runs[-1].get("environment") or None) if runs else None
+    data.update(
+        command=command.strip(),
+        commit=state.label,
+        dirty=state.dirty,
+        dirty_banner=dirty_banner(state),
+        machine=(env or {}).get("cpu") or "?",
+        wall_time=_wall_time(runs),
+    )
+    readme = write_outputs(data, Path(a.out), env)
+    if not a.quiet:
+        print(f"{PROG}: {len(data['cells'])} cells -> {readme} ({time.perf_counter() - t0:.0f} s)", file=sys.stderr)
     return 0
 
 

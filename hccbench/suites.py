@@ -93,11 +93,14 @@ class ControllerSpec:
         name: Registered controller name.
         settings: Constructor settings (``Controller(**settings)``).
         solvers: SDP back-end specs (controllers with ``uses_sdp``; empty: :data:`DEFAULT_SOLVER`).
+        label: The cell label ("": :func:`hccbench.labels.cell_label` of name, back-end and settings); a study
+            names its variants with it (the label also seeds the cell's bootstrap streams).
     """
 
     name: str
     settings: dict[str, Any] = field(default_factory=dict)
     solvers: tuple[str, ...] = ()
+    label: str = ""
 
 
 @dataclass(frozen=True)
@@ -115,6 +118,10 @@ class SuiteEntry:
         optional: Skip (with a note) when the task is not registered, instead of failing.
         transform: Derives the compared stack from the loaded one before the overrides (e.g. fewer levels,
             :func:`hccbench.scaling.derive_stack`); None: the stack as loaded.
+        pool_seeds: One comparison for all seeds, on the concatenation of the seeds' noise banks (every
+            statistic is then computed on the pooled runs, e.g. the promise study), instead of one per seed.
+        linear_model: Also run every policy on its linear model (S-2) with the same noise and store the
+            linear-model metrics (``<task>.lin_promise``, :func:`hccbench.linear_model.linear_metrics`).
     """
 
     task: str
@@ -125,6 +132,8 @@ class SuiteEntry:
     hcc: dict[str, Any] = field(default_factory=dict)
     optional: bool = False
     transform: Callable[[TaskStack], TaskStack] | None = None
+    pool_seeds: bool = False
+    linear_model: bool = False
 
 
 @dataclass(frozen=True)
@@ -176,6 +185,9 @@ class ComparisonPlan:
         cells: Its cells, the noise-free reference first.
         file_horizon: The horizon in the task's file (``stack.horizon`` differs only under an override).
         task: How the task was named: a registered task name, or the path of a file no registered task has.
+        pool: Seeds whose banks are concatenated into this comparison's bank (``seed`` is the first; empty: the
+            one bank of ``seed``); ``samples`` runs per seed.
+        linear_model: Also evaluate every policy on its linear model (:attr:`SuiteEntry.linear_model`).
     """
 
     stack: TaskStack
@@ -184,6 +196,8 @@ class ComparisonPlan:
     cells: tuple[CellPlan, ...]
     file_horizon: int = 0
     task: str = ""
+    pool: tuple[int, ...] = ()
+    linear_model: bool = False
 
 
 @dataclass
@@ -546,14 +560,25 @@ def expand(suite: Suite, f: Filters | None = None, notes: list[str] | None = Non
             cls = registry.load("controllers", c.name)
             sdp = bool(getattr(cls, "uses_sdp", False))
             settings = _settings_for(c, sdp, f, notes)
-            for s in _solvers_for(c, registry.backend_use(cls), f):
-                lab = cell_label(c.name, s, settings)
+            backends = _solvers_for(c, registry.backend_use(cls), f)
+            for s in backends:
+                own = c.label if len(backends) == 1 else f"{c.label}[{s}]"
+                lab = own if c.label else cell_label(c.name, s, settings)
                 if any(x.label == lab for x in cells):
                     continue
                 cells.append(CellPlan(c.name, s, settings, lab, uses_sdp=sdp))
         samples = int(f.samples or e.samples)
-        for seed in f.seeds if f.seeds is not None else e.seeds:
-            plans.append(ComparisonPlan(stack, int(seed), samples, tuple(cells), file_horizon, e.task))
+        seeds = [int(s) for s in (f.seeds if f.seeds is not None else e.seeds)]
+        if e.pool_seeds:
+            pool = tuple(seeds)
+            plans.append(
+                ComparisonPlan(stack, pool[0], samples, tuple(cells), file_horizon, e.task, pool, e.linear_model)
+            )
+        else:
+            for seed in seeds:
+                plans.append(
+                    ComparisonPlan(stack, seed, samples, tuple(cells), file_horizon, e.task, (), e.linear_model)
+                )
     if not plans:
         raise UsageError(
             f"no cells to run: no task of suite '{suite.name}' is for robot(s) {', '.join(f.robots or [])} "
@@ -592,8 +617,9 @@ def describe(plans: Sequence[ComparisonPlan]) -> dict[str, Any]:
                 "samples": [],
             },
         )
-        if p.seed not in d["seeds"]:
-            d["seeds"].append(p.seed)
+        for seed in p.pool or (p.seed,):
+            if seed not in d["seeds"]:
+                d["seeds"].append(seed)
         if p.samples not in d["samples"]:
             d["samples"].append(p.samples)
         d["cells"] = [c.label for c in p.cells]

@@ -79,6 +79,8 @@ class CompareJob:
     samples: int
     requests: list[RunRequest]
     record_path: str | None = None
+    pool: tuple[int, ...] = ()  # seeds whose banks are concatenated (empty: the bank of ``seed``)
+    linear_model: bool = False  # also evaluate every policy on its linear model
 
 
 @dataclass
@@ -184,7 +186,15 @@ def _execute(job: Any) -> Any:
                 reply.status, reply.message = "error", pol.message or "prepare returned no policy"
             return reply
         if isinstance(job, CompareJob):
-            comp = evaluate(job.stack, job.seed, job.samples, job.requests, record_path=job.record_path)
+            comp = evaluate(
+                job.stack,
+                job.seed,
+                job.samples,
+                job.requests,
+                record_path=job.record_path,
+                pool=job.pool,
+                linear_model=job.linear_model,
+            )
             return CompareReply(
                 summarize(comp),
                 t0,

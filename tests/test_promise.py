@@ -10,6 +10,7 @@
 
 from __future__ import annotations
 
+import json
 from dataclasses import replace
 
 import numpy as np
@@ -17,19 +18,23 @@ import pytest
 from scipy import stats
 
 from hccbench import iteration as it
+from hccbench import promise
 from hccbench.conic import make_solver
 from hccbench.controllers.hcc_iter import HCCIter
 from hccbench.errors import UsageError
+from hccbench.evaluate import RunRequest, evaluate
 from hccbench.hcc import build
 from hccbench.hcc import curvature as cv
 from hccbench.hcc.history.lifting import build_model
 from hccbench.hcc.history.stack import solve_stack
-from hccbench.metrics import largest_generalized_eig, unbiased_covariance
+from hccbench.linear_model import concat_rollouts, linear_rollout, linear_task_states
+from hccbench.metrics import largest_generalized_eig, run_metrics, unbiased_covariance
 from hccbench.policies import HistoryPolicy
-from hccbench.promise import VARIANT_BY_KEY, linear_rollout, linear_task_states, render_readme, run_cell
+from hccbench.results import ControllerRun
 from hccbench.robot import TaskMapSpec
 from hccbench.scenario import build_scenario
 from hccbench.sim import rollout
+from hccbench.store import Store
 from hccbench.taskfile import resolve_task
 
 ALPHA = 1e-3  # family-wise error rate of every statistical check (Bonferroni inside)
@@ -287,16 +292,64 @@ def test_hcc_iter_plugin_settings_and_policy() -> None:
     assert info["base"] == "hcc-fast" and pol.report.formulation == "hcc-iter" and pol.report.levels
 
 
-def test_report_cell_and_render(tmp_path) -> None:
-    sc = build_scenario(resolve_task("dipc_paper").with_overrides(horizon=10))
-    v = VARIANT_BY_KEY["hcc-fast"]
-    cell = run_cell("dipc_paper", 10, v, [0, 1], 40, {}, sc)
-    assert cell["status"] == "ok" and cell["samples"] == 80
-    r = cell["tasks"]["ee"]
-    assert len(r["promise_seeds"]) == 2 and r["promise_ci"][0] <= r["promise"] <= r["promise_ci"][1]
-    assert r["pred_promise"] <= 1.0 + 1e-6
-    text = render_readme({"cells": [cell], "seeds": [0, 1], "samples": 40}, tmp_path, "cmd")
-    assert "dipc_paper, N = 10" in text and "hcc-fast" in text
+def test_pooled_comparison_is_the_metrics_of_the_concatenated_banks() -> None:
+    """evaluate(pool=(0, 1)) equals run_metrics of the two banks' rollouts concatenated, computed here."""
+    st = resolve_task("dipc_paper").with_overrides(horizon=10)
+    sc = build_scenario(st)
+    lab, s = "hcc-fast", {"hierarchy": "state"}
+    comp = evaluate(st, 0, 20, [RunRequest(lab, lab, "clarabel", s)], pool=(0, 1), linear_model=True, scenario=sc)
+    m = comp.metrics[lab]
+    from hccbench.evaluate import prepare
+
+    pol, _ = prepare(sc, lab, "clarabel", s)
+    banks = [sc.bank(k, 20) for k in (0, 1)]
+    ros = [rollout(sc.sim_plant, pol.policy, sc.initial_states(b), b, sc.N, sc.torque_limit) for b in banks]
+    run = ControllerRun(lab, lab, "clarabel", "ok", rollouts=concat_rollouts(ros))
+    ref = run_metrics(sc, run)
+    assert m["samples"] == 40
+    for t in ("ee", "cart"):
+        assert m[f"{t}.promise"] == ref[f"{t}.promise"] and m[f"{t}.promise.ci"] == ref[f"{t}.promise.ci"]
+        assert m[f"{t}.chance"] == ref[f"{t}.chance"]
+        seeds = [
+            float(largest_generalized_eig(unbiased_covariance(sc.task_states(r.X)[i][:, -1, : tk.dim]), tk.sigma_d))
+            for r in ros
+            for i, tk in enumerate(sc.stack.tasks)
+            if tk.name == t
+        ]
+        assert m[f"{t}.promise_seeds"] == seeds
+    # the linear-model ratio is the one of the linearised outputs of the linear rollouts, recomputed here
+    X_lin, U_lin = pol.policy.X_ref, pol.policy.U_ref
+    lin = concat_rollouts([linear_rollout(sc.plant, pol.policy, X_lin, U_lin, sc.initial_states(b), b) for b in banks])
+    ts = linear_task_states(sc, X_lin, lin.X)
+    for i, tk in enumerate(sc.stack.tasks):
+        lam = float(largest_generalized_eig(unbiased_covariance(ts[i][:, -1, : tk.dim]), tk.sigma_d))
+        assert m[f"{tk.name}.lin_promise"] == pytest.approx(lam, rel=1e-12)
+        lo, hi = m[f"{tk.name}.lin_promise.ci"]
+        assert lo <= lam <= hi
+
+
+def test_promise_study_through_the_harness(tmp_path) -> None:
+    """The wrapper runs the suite into a store and renders the report; the numbers are the store's."""
+    out, store_dir = tmp_path / "out", tmp_path / "store"
+    argv = ["--scenarios", "dipc_paper", "--variants", "hcc-fast", "--samples", "20", "--jobs", "1"]
+    argv += ["--store", str(store_dir), "--out", str(out), "--allow-dirty", "--quiet"]
+    assert promise.main(argv) == 0
+    data = json.loads((out / "promise.json").read_text())
+    (cell,) = data["cells"]
+    assert cell["status"] == "ok" and cell["samples"] == 40 and cell["variant"] == "hcc-fast"
+    with Store(store_dir) as st:
+        (stored,) = [c for c in st.cells() if c["label"] == "hcc-fast"]
+        term = st.terminal(stored["cell_key"])
+    sc = build_scenario(resolve_task("dipc_paper"))
+    for tk in sc.stack.tasks:
+        r = cell["tasks"][tk.name]
+        lam = float(largest_generalized_eig(unbiased_covariance(term[tk.name]), tk.sigma_d))
+        assert r["promise"] == pytest.approx(lam, rel=1e-12)  # pooled runs = both seeds' terminal samples
+        assert len(r["promise_seeds"]) == 2 and r["promise_ci"][0] <= r["promise"] <= r["promise_ci"][1]
+        assert r["chance_constrained_stage"] in range(1, sc.N)  # hcc-fast: no terminal chance on the DIPC stack
+    text = (out / "README.md").read_text()
+    assert "dipc_paper, N = 30" in text and "hcc-fast" in text and "promise.png" in text
+    assert promise.main(["--variants", "nope", "--allow-dirty", "--render-only"]) == 2
 
 
 # ================================================================================================ slow
