@@ -37,13 +37,9 @@ and the skip table come from this module).
 from __future__ import annotations
 
 import argparse
-import json
 import math
-import pickle
-import platform
 import sys
-import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, replace
 from functools import partial
 from pathlib import Path
@@ -52,8 +48,13 @@ from typing import Any
 import numpy as np
 from scipy import stats
 
+from hccbench.document import Block, from_template, load_template, render_markdown
+from hccbench.fmt import MISSING, interval, number, with_ci
 from hccbench.hcc.report import SolveReport
+from hccbench.jsonable import dumps
 from hccbench.taskfile import TaskStack
+
+PROG = "python -m hccbench.scaling"
 
 # robot -> (base stack, stack whose per-level Ru the arms take, or None)
 ROBOTS: tuple[tuple[str, str, str | None], ...] = (
@@ -171,9 +172,14 @@ def stack_history_size(stack: TaskStack, N: int) -> dict[str, int]:
     return history_size(n, N, _rank(stack.q_cov), _rank(stack.W), t1.dim, d1)
 
 
+#: Formulations whose SDP size is estimated before anything is built (and so may be skipped): the history
+#: formulation's grows as O(N²) (:func:`stack_history_size`); the per-stage ones are never skipped.
+SIZE_ESTIMATES: dict[str, Callable[[TaskStack, int], dict[str, int]]] = {"hcc": stack_history_size}
+
+
 def skip_reason(controller: str, estimate: dict[str, int]) -> str | None:
-    """Why a cell is not run (None: it is): the history formulation beyond the sweep's size budget."""
-    if controller != "hcc" or not estimate:
+    """Why a cell is not run (None: it is): an estimated formulation beyond the sweep's size budget."""
+    if controller not in SIZE_ESTIMATES or not estimate:
         return None
     psd, nv = estimate["largest_psd"], estimate["n_vars"]
     if psd > HISTORY_MAX_PSD or nv > HISTORY_MAX_VARS:
@@ -206,9 +212,9 @@ def grid(robots: Sequence[str] | None = None, horizons: Sequence[int] = HORIZONS
         for levels in range(1, m + 1):
             derived = derive_stack(stack, levels, ru_from)
             for N in horizons:
-                est = stack_history_size(derived, N)
                 for ctrl, solver, settings in _formulations(robot, levels, m, N):
-                    e = est if ctrl == "hcc" else {}
+                    size = SIZE_ESTIMATES.get(ctrl)
+                    e = size(derived, N) if size is not None else {}
                     cells.append(GridCell(robot, n, levels, N, ctrl, solver, settings, e, skip_reason(ctrl, e)))
     return cells
 
@@ -322,41 +328,6 @@ def trace_ratio(a: np.ndarray, b: np.ndarray, n_boot: int = 500, seed: int = 0) 
     return {"ratio": tr(a) / tr(b), "ci": np.quantile(reps, [0.025, 0.975]).tolist()}
 
 
-def run_plan(plan: Any, cells: list[GridCell], samples: int) -> list[dict[str, Any]]:
-    """Prepare every SDP cell of one comparison, simulate them with OSC on one noise bank, return result rows."""
-    from hccbench.evaluate import RunRequest, evaluate, prepare
-    from hccbench.scenario import build_scenario
-    from hccbench.suites import cell_label
-
-    stack = plan.stack
-    sc = build_scenario(stack)
-    rows, reqs = [], []
-    for c in cells:
-        label = cell_label(c.controller, c.solver, c.settings)
-        pol, wall = prepare(sc, c.controller, c.solver, dict(c.settings))
-        row = _row(c, stack.name)
-        row.update({"status": pol.status, "message": (pol.message or "")[:300], "prepare_time": wall})
-        row.update(_sizes_and_times(c.controller, pol.info or {}))
-        if pol.status == "ok" and pol.policy is not None:
-            reqs.append(RunRequest(label, c.controller, c.solver, dict(c.settings), policy=pickle.dumps(pol)))
-        rows.append((label, row))
-    comp = evaluate(stack, plan.seed, samples, reqs, scenario=sc) if reqs else None
-    out = []
-    for label, row in rows:
-        if comp is not None and row["status"] == "ok":
-            runs = {r.label: r for r in comp.runs}
-            r, o = runs.get(label), runs.get("osc")
-            if r is not None and o is not None and r.status == "ok" and r.task_states and o.task_states:
-                d1 = stack.tasks[0].dim
-                keep = ~(r.rollouts.diverged | o.rollouts.diverged)
-                tr = trace_ratio(r.task_states[0][keep, -1, :d1], o.task_states[0][keep, -1, :d1])
-                row["var_ratio"], row["var_ratio_ci"] = tr["ratio"], tr["ci"]
-                row["diverged"] = int(r.rollouts.diverged.sum())
-                row["samples"] = samples
-        out.append(row)
-    return out
-
-
 def _row(c: GridCell, stack_name: str) -> dict[str, Any]:
     return {
         "robot": c.robot,
@@ -371,61 +342,74 @@ def _row(c: GridCell, stack_name: str) -> dict[str, Any]:
     }
 
 
-def run(
-    out: Path, samples: int = SAMPLES, robots: Sequence[str] | None = None, horizons: Sequence[int] = HORIZONS
-) -> dict:
-    """Run the sweep, writing ``out/results.json`` after every comparison; returns the results document."""
-    from hccbench.suites import expand
+CellIndex = tuple[str, int, int, str]
 
-    out.mkdir(parents=True, exist_ok=True)
-    t0 = time.perf_counter()
-    cells = grid(robots, horizons)
-    by_key: dict[tuple[str, int, int], list[GridCell]] = {}
-    rows: list[dict[str, Any]] = []
+
+def _index(cells: Sequence[dict[str, Any]]) -> dict[CellIndex, dict[str, Any]]:
+    """The latest stored cell per (robot, N, levels, label)."""
+    out: dict[CellIndex, dict[str, Any]] = {}
     for c in cells:
-        if c.skip is not None:
-            rows.append({**_row(c, ""), "status": "skipped", "message": c.skip})
-        else:
-            by_key.setdefault((c.robot, c.levels, c.N), []).append(c)
-    plans = expand(scaling_suite(robots, horizons, samples))
-    doc = {"meta": _meta(samples), "rows": rows}
-    for p in plans:
-        key = (p.stack.robot, len(p.stack.tasks), p.stack.horizon)  # robot keys are the registry names
-        t1 = time.perf_counter()
-        rows.extend(run_plan(p, by_key.get(key, []), samples))
-        print(f"{p.stack.name} N={p.stack.horizon}: {time.perf_counter() - t1:.1f} s", flush=True)
-        doc["meta"]["wall_time"] = time.perf_counter() - t0
-        (out / "results.json").write_text(json.dumps(doc, indent=1, default=_json_default), encoding="utf-8")
-    return doc
+        levels = len(((c.get("config") or {}).get("stack") or {}).get("tasks") or [])
+        k = (c["robot"], int(c["horizon"]), levels, c["label"])
+        if k not in out or float(c.get("finished_at") or 0.0) >= float(out[k].get("finished_at") or 0.0):
+            out[k] = c
+    return out
 
 
-def _json_default(x: Any) -> Any:
-    if isinstance(x, np.generic):
-        return x.item()
-    if isinstance(x, np.ndarray):
-        return x.tolist()
-    return str(x)
+def stored_rows(
+    cells: Sequence[dict[str, Any]],
+    terminal: Callable[[str], dict[str, np.ndarray]],
+    robots: Sequence[str] | None = None,
+    horizons: Sequence[int] = HORIZONS,
+) -> list[dict[str, Any]]:
+    """One result row per cell of :func:`grid`, from the harness's store (skipped cells with their estimate).
 
+    Sizes and times come from the cell's stored solve report (:func:`_sizes_and_times`); the variance ratio is
+    :func:`trace_ratio` of the level-1 terminal positions against OSC's of the same comparison (same noise,
+    paired), from the store's terminal samples, when neither lost a run to divergence (the store keeps the
+    positions of the runs that did not diverge, so the pairing is known only then; None otherwise). A grid
+    cell not in the store is a row with status ``missing``.
 
-def _meta(samples: int) -> dict[str, Any]:
-    from hccbench.report import environment
+    Args:
+        cells: :meth:`hccbench.store.Store.cells`.
+        terminal: :meth:`hccbench.store.Store.terminal` (cell key -> terminal positions per task).
+        robots: Robots of the grid (None: all).
+        horizons: Horizons of the grid.
+    """
+    from hccbench.labels import cell_label
 
-    env = environment(["clarabel", "scs"])
-    return {
-        "command": "python -m hccbench.scaling " + " ".join(sys.argv[1:]),
-        "samples": samples,
-        "seed": SEED,
-        "cell_time_limit": CELL_TIME_LIMIT,
-        "history_max_psd": HISTORY_MAX_PSD,
-        "history_max_vars": HISTORY_MAX_VARS,
-        "horizons": list(HORIZONS),
-        "cpu": env.get("cpu"),
-        "cores": env.get("cores"),
-        "python": platform.python_version(),
-        "versions": env.get("versions"),
-        "solvers": env.get("solvers"),
-        "date": env.get("date"),
-    }
+    idx = _index(cells)
+    rows: list[dict[str, Any]] = []
+    for g in grid(robots, horizons):
+        row = _row(g, "")
+        if g.skip is not None:
+            rows.append({**row, "status": "skipped", "message": g.skip})
+            continue
+        c = idx.get((g.robot, g.N, g.levels, cell_label(g.controller, g.solver, g.settings)))
+        if c is None:
+            rows.append({**row, "status": "missing", "message": "not in the store (run the suite)"})
+            continue
+        row.update(
+            {
+                "stack": c["task"],
+                "status": c["status"],
+                "message": (c.get("error") or "")[:300],
+                "prepare_time": float(c.get("prepare_time") or 0.0),
+            }
+        )
+        row.update(_sizes_and_times(g.controller, c.get("info") or {}))
+        osc = idx.get((g.robot, g.N, g.levels, "osc"))
+        m = c.get("metrics") or {}
+        if c["status"] == "ok" and osc is not None and osc["status"] == "ok":
+            t1 = ((c.get("config") or {}).get("stack") or {}).get("tasks", [{}])[0].get("name")
+            a, b = terminal(c["cell_key"]).get(t1), terminal(osc["cell_key"]).get(t1)
+            full = int(m.get("diverged") or 0) == 0 and int((osc.get("metrics") or {}).get("diverged") or 0) == 0
+            tr = trace_ratio(a, b) if full and a is not None and b is not None else {"ratio": None, "ci": None}
+            row["var_ratio"], row["var_ratio_ci"] = tr["ratio"], tr["ci"]
+            row["diverged"] = int(m.get("diverged") or 0)
+            row["samples"] = int(m.get("samples") or 0)
+        rows.append(row)
+    return rows
 
 
 # ============================================================================================ report
@@ -469,14 +453,6 @@ def growth_rates(rows: list[dict[str, Any]], metric: str = "solve_time") -> list
             sub = f"{DOF_LEVELS} levels, all N (N intercepts)"
             out.append({"formulation": f, "against": "DoF", "subset": sub, **fit})
     return out
-
-
-def _fmt(v: Any, spec: str = ".3g") -> str:
-    if v is None:
-        return "–"
-    if isinstance(v, float):
-        return format(v, spec)
-    return str(v)
 
 
 def _legend(axes: Any, **kw: Any) -> None:
@@ -565,108 +541,41 @@ def plots(rows: list[dict[str, Any]], out: Path) -> dict[str, str]:
     return paths
 
 
-def render(doc: dict[str, Any], out: Path) -> Path:
-    """``out/README.md`` (and the plots) from a results document."""
-    rows = doc["rows"]
-    meta = doc["meta"]
-    figs = plots(rows, out)
-    fits = growth_rates(rows)
+def _ci2(f: dict[str, Any] | None) -> str:
+    return MISSING if f is None else interval(f.get("ci"))
+
+
+def fit_rows(rows: list[dict[str, Any]]) -> list[list[str]]:
+    """The table of fitted growth rates: solve time and setup + solve time, per formulation and subset."""
     fits_total = {(f["formulation"], f["against"], f["subset"]): f for f in growth_rates(rows, "total")}
-    n_ok = sum(r["status"] == "ok" for r in rows)
-    n_skip = sum(r["status"] == "skipped" for r in rows)
-    n_fail = len(rows) - n_ok - n_skip
-    L = [
-        "# Scaling of the HCC SDPs: horizon, degrees of freedom, levels",
-        "",
-        "Generated by `python -m hccbench.scaling --out reports/scaling` (the module `hccbench/scaling.py` describes "
-        "the grid, the stacks and the skip rule; `--report-only` re-renders this page from `results.json`). "
-        f"Machine: {meta.get('cpu')}, {meta.get('cores')} cores (shared with other work), Python {meta.get('python')}; "
-        f"{meta.get('date')}. Back-ends: "
-        + ", ".join(f"{k} {v}" for k, v in (meta.get("solvers") or {}).items())
-        + f". Whole sweep: {meta.get('wall_time', float('nan')) / 60:.1f} min.",
-        "",
-        "**Grid.** Robots DIPC (3 DoF, `dipc_paper`), UR5 and Z1 (6 DoF), Panda (7 DoF) (the arms: their `*_reach` "
-        "stack with the acceleration-metric torque weight `Ru = 0.01 M(q0)^-1` of the `*_torque` stacks, no torque "
-        "limits); 1 to all levels (the first m levels of the stack); N = 10, 20, 30, 40 (dt = 0.033 s). "
-        "Formulations: `hcc` (history feedback, docs/method.md 3) on Clarabel, and on SCS for the DIPC and at N = 10 "
-        "with all levels; `hcc-sf` (per-stage SDP, docs/method.md 11) on Clarabel; `hcc-fast` (the same problem by the "
-        f"Riccati dual method, Clarabel only as its fallback). {meta.get('samples')} Monte-Carlo runs per cell "
-        "(seed 0, common random numbers with OSC), chance constraints on (the stacks' own settings), "
-        f"{meta.get('cell_time_limit'):g} s limit per SDP stack.",
-        "",
-        f"**Cells:** {len(rows)} in all: {n_ok} solved, {n_fail} failed (status in the table), {n_skip} skipped by "
-        f"the size rule: the history formulation is not run when its task-1 SDP would have a PSD block above "
-        f"{meta.get('history_max_psd')} or more than {meta.get('history_max_vars')} variables (estimated from the "
-        "stack before anything is built; the estimate of the largest block equals the built one, "
-        "`tests/test_scaling.py`).",
-        "",
-        "**Columns.** Sizes are the largest over the levels' SDPs (last constraint-generation round): "
-        "variables, cone rows, largest PSD block, number of PSD cones. Setup = assembly of the conic data plus the "
-        "back-end's setup, summed over levels and rounds; solve = time inside the back-end, summed likewise "
-        "(`hcc-fast`: its dual iterations). Variance ratio = tr of the Monte-Carlo terminal level-1 covariance / "
-        "OSC's on the nonlinear plant (same noise), with a paired bootstrap 95 % interval.",
-        "",
-        "## Fitted growth rates",
-        "",
-        "Least-squares slopes of log(solve time) against log N and against log DoF (successful cells only), with "
-        "95 % Student-t intervals; pooled fits have one intercept per robot (vs N) or per horizon (vs DoF).",
-        "",
-        "| formulation | against | cells | slope (solve) | 95 % interval | slope (setup + solve) | 95 % interval |",
-        "|:---|:---|:---|---:|:---|---:|:---|",
-    ]
-
-    def ci_(f: dict[str, Any] | None) -> str:
-        return "–" if f is None or f["ci"] is None else f"[{f['ci'][0]:.2f}, {f['ci'][1]:.2f}]"
-
-    for f in fits:
+    out = []
+    for f in growth_rates(rows):
         t = fits_total.get((f["formulation"], f["against"], f["subset"]))
-        L.append(
-            f"| {f['formulation']} | {f['against']} | {f['subset']} (n = {f['n']}) | {_fmt(f['slope'], '.2f')} | "
-            f"{ci_(f)} | {_fmt(None if t is None else t['slope'], '.2f')} | {ci_(t)} |"
+        out.append(
+            [
+                f["formulation"],
+                f["against"],
+                f"{f['subset']} (n = {f['n']})",
+                number(f["slope"]),
+                _ci2(f),
+                number(None if t is None else t["slope"]),
+                _ci2(t),
+            ]
         )
-    L += ["", *_reading(rows, fits)]
-    L += ["", "## Plots", ""]
-    for key, alt in (("N", "solve time vs N"), ("DoF", "solve time vs DoF"), ("levels", "solve time vs levels")):
-        L.append(f"![{alt}]({figs[key]})")
-        L.append("")
-    L += [
-        "## Every cell",
-        "",
-        "| robot | DoF | levels | N | formulation | status | vars | rows | max PSD | #PSD | setup (s) | solve (s) | "
-        "var ratio [95 %] | note |",
-        "|:---|---:|---:|---:|:---|:---|---:|---:|---:|---:|---:|---:|:---|:---|",
-    ]
-    order = {r: i for i, (r, _, _) in enumerate(ROBOTS)}
-    for r in sorted(rows, key=lambda r: (order.get(r["robot"], 9), r["levels"], r["N"], r["formulation"])):
-        est = r.get("estimate") or {}
-        vr = r.get("var_ratio")
-        vrs = "–" if vr is None else f"{vr:.3g} [{r['var_ratio_ci'][0]:.3g}, {r['var_ratio_ci'][1]:.3g}]"
-        if r["status"] == "skipped":
-            sizes = [f"~{est.get('n_vars')}", "–", f"~{est.get('largest_psd')}", "–"]
-        else:
-            sizes = [_fmt(r.get(k)) for k in ("n_vars", "n_rows", "largest_psd", "n_psd")]
-        note = (r.get("message") or "").replace("|", "/")
-        note = note if r["status"] != "ok" else ""
-        L.append(
-            f"| {r['robot']} | {r['dof']} | {r['levels']} | {r['N']} | {r['formulation']} | {r['status']} | "
-            + " | ".join(sizes)
-            + f" | {_fmt(r.get('setup_time'))} | {_fmt(r.get('solve_time'))} | {vrs} | {note[:160]} |"
-        )
-    path = out / "README.md"
-    path.write_text("\n".join(L) + "\n", encoding="utf-8")
-    return path
+    return out
 
 
-def _reading(rows: list[dict[str, Any]], fits: list[dict[str, Any]]) -> list[str]:
-    """Data-driven notes on how to read the fits (what is pooled, where the formulations stop)."""
+def reading(rows: list[dict[str, Any]]) -> list[str]:
+    """Data-driven notes on the fits: each formulation's pooled slope and largest N, where the skip rule stops."""
+    fits = growth_rates(rows)
     pooled = {f["formulation"]: f for f in fits if f["against"] == "N" and f["subset"].startswith("all robots")}
     ok = _ok(rows)
-    lines = ["**Reading the fits.**", ""]
+    lines = []
     for form, f in sorted(pooled.items()):
         n_max = max((r["N"] for r in ok if r["formulation"] == form), default=0)
         if f["slope"] is not None:
             lines.append(
-                f"- `{form}`: solve time grows as N^{f['slope']:.2f} (pooled over robots); solved up to N = {n_max}."
+                f"`{form}`: solve time grows as N^{number(f['slope'])} (pooled over robots); solved up to N = {n_max}."
             )
     stops: dict[str, int] = {}
     for r in rows:
@@ -675,41 +584,187 @@ def _reading(rows: list[dict[str, Any]], fits: list[dict[str, Any]]) -> list[str
     if stops:
         where = ", ".join(f"N = {N} on {robot}" for robot, N in sorted(stops.items(), key=lambda x: x[1]))
         lines.append(
-            f"- The history formulation stops (skip rule) at {where}; the per-stage formulations run every cell."
+            f"The history formulation stops (skip rule) at {where}; the per-stage formulations run every cell."
         )
-    lines += [
-        "- Solve times depend on the active chance constraints as much as on the size: the history SDP gains one "
-        "PSD cone per chance stage that constraint generation imposes (column #PSD), so a cell whose chance "
-        "constraints bind (the DIPC, the 3-level arms at N = 20-30) costs more than its size alone says, and the "
-        "per-robot slopes vary with it. Setup (the Python assembly of the conic data) is a large part of the history "
-        "formulation's total on the arms at N >= 20.",
-        "- The DoF fits compare the DIPC (3 DoF) with the arms (6, 6, 7 DoF) at two levels: different tasks, "
-        "references and active constraints, with only three distinct DoF values. For `hcc` the slope is negative "
-        "because the DIPC's chance constraints bind (10-31 PSD cones) while the 2-level arm stacks impose at most "
-        "a few; treat the DoF slopes as descriptive of these stacks, not as an exponent of n.",
-        "- Failed cells are left out of the fits: the DIPC's 1-level stack at N = 10 (its stage-4 chance bound lies "
-        "below the noise no input can influence) and its 2-level stack at N = 20 (infeasible for every "
-        "formulation, the dual method included).",
-        "",
-    ]
     return lines
 
 
+CELL_HEADER = [
+    "robot",
+    "DoF",
+    "levels",
+    "N",
+    "formulation",
+    "status",
+    "vars",
+    "rows",
+    "max PSD",
+    "#PSD",
+    "setup (s)",
+    "solve (s)",
+    "var ratio [95 %]",
+    "note",
+]
+
+
+def cell_rows(rows: list[dict[str, Any]]) -> list[list[str]]:
+    """Every cell of the grid (skipped ones with the estimated sizes, ``~``)."""
+    order = {r: i for i, (r, _, _) in enumerate(ROBOTS)}
+    out = []
+    for r in sorted(rows, key=lambda r: (order.get(r["robot"], 9), r["levels"], r["N"], r["formulation"])):
+        est = r.get("estimate") or {}
+        if r["status"] == "skipped":
+            sizes = [f"~{est.get('n_vars')}", MISSING, f"~{est.get('largest_psd')}", MISSING]
+        else:
+            sizes = [number(r.get(k)) for k in ("n_vars", "n_rows", "largest_psd", "n_psd")]
+        note = (r.get("message") or "").replace("|", "/") if r["status"] != "ok" else ""
+        out.append(
+            [r["robot"], str(r["dof"]), str(r["levels"]), str(r["N"]), r["formulation"], r["status"], *sizes]
+            + [
+                number(r.get("setup_time")),
+                number(r.get("solve_time")),
+                with_ci(r.get("var_ratio"), r.get("var_ratio_ci")),
+            ]
+            + [note[:160]]
+        )
+    return out
+
+
+def build_report(doc: dict[str, Any], figs: dict[str, str], env: dict[str, Any] | None = None) -> list[Block]:
+    """The document of ``reports/scaling`` (``templates/scaling.md`` filled from the results document)."""
+    from hccbench.report_sections import provenance_blocks
+
+    rows, meta = doc["rows"], doc["meta"]
+    n_ok = sum(r["status"] == "ok" for r in rows)
+    n_skip = sum(r["status"] == "skipped" for r in rows)
+    wall = meta.get("wall_time")
+    fields = {
+        "command": meta.get("command", PROG),
+        "commit": meta.get("commit", "unknown"),
+        "cpu": meta.get("cpu", "?"),
+        "cores": meta.get("cores", "?"),
+        "wall_min": number(None if wall is None else float(wall) / 60.0),
+        "samples": meta.get("samples"),
+        "cell_time_limit": number(meta.get("cell_time_limit")),
+        "n_cells": len(rows),
+        "n_ok": n_ok,
+        "n_failed": len(rows) - n_ok - n_skip,
+        "n_skipped": n_skip,
+        "history_max_psd": meta.get("history_max_psd"),
+        "history_max_vars": meta.get("history_max_vars"),
+    }
+    banner = meta.get("dirty_banner") or ""
+    blocks = {
+        "dirty": [Block("note", banner.removeprefix("> "))] if banner else [],
+        "fits": [
+            Block(
+                "table",
+                [
+                    "formulation",
+                    "against",
+                    "cells",
+                    "slope (solve)",
+                    "95 % interval",
+                    "slope (setup + solve)",
+                    "95 % interval",
+                ],
+                fit_rows(rows),
+            )
+        ],
+        "reading": [Block("ul", reading(rows))] if reading(rows) else [],
+        "plots": [Block("img", figs[k], alt) for k, alt in FIGURES if k in figs],
+        "cells": [Block("table", CELL_HEADER, cell_rows(rows))],
+        "provenance": provenance_blocks(env) if env else [],
+    }
+    return from_template(load_template("scaling"), fields, blocks)
+
+
+FIGURES = (("N", "solve time vs N"), ("DoF", "solve time vs DoF"), ("levels", "solve time vs levels"))
+
+
+def write_outputs(doc: dict[str, Any], out: Path, env: dict[str, Any] | None = None) -> Path:
+    """``results.json``, the plots and ``README.md`` of the results document in ``out``."""
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "results.json").write_text(dumps(doc) + "\n", encoding="utf-8")
+    figs = plots(doc["rows"], out)
+    path = out / "README.md"
+    path.write_text(render_markdown(build_report(doc, figs, env)), encoding="utf-8")
+    return path
+
+
+def _harness_args(a: argparse.Namespace) -> argparse.Namespace:
+    from hccbench.cli import build_parser
+
+    argv = ["run", "--suite", "scaling", "--out", a.store, "--no-report", "--no-record", "--allow-failures"]
+    if a.jobs is not None:
+        argv += ["--jobs", str(a.jobs)]
+    if a.quiet:
+        argv.append("--quiet")
+    return build_parser().parse_args(argv)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
-    """``python -m hccbench.scaling --out DIR [--samples S] [--report-only] [--robots ...] [--horizons ...]``."""
-    ap = argparse.ArgumentParser(prog="python -m hccbench.scaling", description=__doc__.splitlines()[0])
-    ap.add_argument("--out", default="reports/scaling", help="output directory (results.json, README.md, PNGs)")
+    """``python -m hccbench.scaling``: run the suite through the harness (resumable) and render from the store."""
+    from hccbench import harness
+    from hccbench.errors import EXIT_USAGE, UsageError
+    from hccbench.provenance import dirty_banner, git_state, require_clean
+    from hccbench.store import Store
+
+    ap = argparse.ArgumentParser(prog=PROG, description=(__doc__ or "").splitlines()[0])
+    ap.add_argument("--out", default="reports/scaling", help="report directory (results.json, README.md, PNGs)")
+    ap.add_argument("--store", default="runs/scaling", help="results store of the harness (default runs/scaling)")
     ap.add_argument("--samples", type=int, default=SAMPLES, help=f"Monte-Carlo runs per cell (default {SAMPLES})")
     ap.add_argument("--robots", nargs="*", default=None, help="subset of robots (default all)")
     ap.add_argument("--horizons", nargs="*", type=int, default=list(HORIZONS), help="horizons (default 10 20 30 40)")
-    ap.add_argument("--report-only", action="store_true", help="re-render README.md and plots from results.json")
+    ap.add_argument("--jobs", type=int, default=None, help="harness worker processes (default: all cores)")
+    ap.add_argument("--report-only", action="store_true", help="only render the report from the store")
+    ap.add_argument("--allow-dirty", action="store_true", help="write the report from a modified work tree")
+    ap.add_argument("--quiet", action="store_true", help="no progress output")
     a = ap.parse_args(argv)
-    out = Path(a.out)
-    if a.report_only:
-        doc = json.loads((out / "results.json").read_text(encoding="utf-8"))
-    else:
-        doc = run(out, a.samples, a.robots, a.horizons)
-    print(render(doc, out))
+    try:
+        robots = [r for r, _, _ in ROBOTS]
+        for r in a.robots or []:
+            if r not in robots:
+                raise UsageError(f"unknown robot '{r}' (valid: {', '.join(robots)})")
+        if a.samples < 2:
+            raise UsageError(f"--samples must be >= 2, got {a.samples}")
+        state = git_state()
+        require_clean(state, a.allow_dirty, PROG)
+        if not a.report_only:
+            code = harness.run_command(_harness_args(a), scaling_suite(a.robots, a.horizons, a.samples))
+            if code not in (0, 3):
+                return code
+        store = Store.open_readonly(Path(a.store))
+        if store is None:
+            raise UsageError(f"no results store at '{a.store}' (run without --report-only first)")
+        try:
+            rows = stored_rows(store.cells(), store.terminal, a.robots, a.horizons)
+            runs = store.runs()
+        finally:
+            store.close()
+    except UsageError as exc:
+        print(f"{PROG}: error: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    env = (runs[-1].get("environment") or None) if runs else None
+    meta = {
+        "command": " ".join([PROG, *(argv if argv is not None else sys.argv[1:])]),
+        "commit": state.label,
+        "dirty_banner": dirty_banner(state),
+        "samples": a.samples,
+        "seed": SEED,
+        "cell_time_limit": CELL_TIME_LIMIT,
+        "history_max_psd": HISTORY_MAX_PSD,
+        "history_max_vars": HISTORY_MAX_VARS,
+        "horizons": list(a.horizons),
+        "cpu": (env or {}).get("cpu"),
+        "cores": (env or {}).get("cores"),
+        "wall_time": sum(
+            max(0.0, float(r.get("finished_at") or 0.0) - float(r.get("started_at") or 0.0)) for r in runs
+        ),
+    }
+    path = write_outputs({"meta": meta, "rows": rows}, Path(a.out), env)
+    if not a.quiet:
+        print(f"{PROG}: {len(rows)} cells -> {path}", file=sys.stderr)
     return 0
 
 

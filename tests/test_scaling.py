@@ -122,3 +122,29 @@ def test_trace_ratio():
     assert (
         out["ratio"] == pytest.approx(4.0) and out["ci"][0] == pytest.approx(4.0) and out["ci"][1] == pytest.approx(4.0)
     )
+
+
+def test_report_from_the_store_through_the_harness(tmp_path):
+    """The wrapper runs the suite into a store and renders every grid cell from it (sizes from the solve report)."""
+    out, store = tmp_path / "out", tmp_path / "store"
+    argv = ["--robots", "dipc", "--horizons", "10", "--samples", "8", "--jobs", "1", "--quiet", "--allow-dirty"]
+    assert scaling.main([*argv, "--store", str(store), "--out", str(out)]) == 0
+    import json
+
+    rows = json.loads((out / "results.json").read_text())["rows"]
+    grid = scaling.grid(["dipc"], [10])
+    assert sorted((r["levels"], r["formulation"]) for r in rows) == sorted((c.levels, c.formulation) for c in grid)
+    by = {(r["levels"], r["formulation"]): r for r in rows}
+    full = by[(2, "hcc[clarabel]")]
+    assert full["status"] == "ok" and full["levels_solved"] == 2 and full["samples"] == 8
+    # the size estimate of the skip rule is the built task-1 SDP's largest PSD block
+    assert full["largest_psd"] >= scaling.stack_history_size(resolve_task("dipc_paper"), 10)["largest_psd"]
+    lo, hi = full["var_ratio_ci"]
+    assert lo <= full["var_ratio"] <= hi
+    text = (out / "README.md").read_text()
+    assert text.count("| dipc | 3 |") == len(grid) and "solve_vs_N.png" in text
+    # re-rendering from the store gives the same tables
+    assert scaling.main([*argv, "--store", str(store), "--out", str(tmp_path / "again"), "--report-only"]) == 0
+    again = (tmp_path / "again" / "README.md").read_text()
+    assert again.split("## Fitted")[1].split("## Software")[0] == text.split("## Fitted")[1].split("## Software")[0]
+    assert scaling.main(["--robots", "nope", "--allow-dirty"]) == 2
