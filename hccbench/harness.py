@@ -710,7 +710,8 @@ def dry_run(args: argparse.Namespace) -> list[str]:
     preps: dict[str, bool] = {}
     for p in plans:
         k = comparison_keys(p, versions, hasher)
-        lines.append(f"{p.stack.name} N={p.stack.horizon} seed={p.seed} S={p.samples}")
+        seeds = f"seeds={','.join(map(str, p.pool))}" if p.pool else f"seed={p.seed}"
+        lines.append(f"{p.stack.name} N={p.stack.horizon} {seeds} S={p.samples}")
         for c in p.cells:
             is_done = k.cells[c.label] in done
             n_done += is_done

@@ -119,3 +119,19 @@ def test_html_cells_wrap_between_words_not_inside_intervals():
         "kept: 0.97&nbsp;[0.9,&nbsp;1.0] &lt;&nbsp;η&nbsp;0.990 (ee)"
     )
     assert keep_intervals("plain words stay") == "plain words stay"
+
+
+def test_text_blocks_lists_with_continuations_and_literal_dollars():
+    from hccbench.document import text_blocks
+
+    text = "## Notes\n\n* first item\n  continues\n* second $x$\n\nA paragraph\nover two lines."
+    b = text_blocks(text)
+    assert [x.kind for x in b] == ["h", "ul", "p"]
+    assert b[1].a == ["first item continues", "second $x$"] and b[2].a == "A paragraph over two lines."
+
+
+def test_interval_alone():
+    from hccbench.fmt import MISSING, interval
+
+    assert interval([0.12345, 1234.5]) == "[0.123, 1230]" and interval([0.98765, 1.0], 4) == "[0.9877, 1.000]"
+    assert interval(None) == MISSING and interval([float("nan"), 1.0]) == MISSING
