@@ -438,7 +438,7 @@ def base_time(data: dict[str, Any], c: dict[str, Any]) -> float | None:
 def extra_time(data: dict[str, Any], c: dict[str, Any]) -> float | None:
     """Stand-alone preparation time of a cell minus the time of its base formulation solved once."""
     v = VARIANT_BY_KEY[c["variant"]]
-    if v.key == v.base:
+    if v.key == v.base or not v.iterated:  # plain hcc (markov) executes the same solve as plain hcc
         return 0.0
     b = base_time(data, c)
     return None if b is None else standalone_time(c) - b
