@@ -70,7 +70,7 @@ def _main(argv: list[str], capsys) -> tuple[int, str]:
         (["run", "--solver", "clarabell"], "solver 'clarabell' is not registered"),
         (
             ["run", "--suite", "nosuch"],
-            "unknown suite 'nosuch' (valid: all-robots, default, paper, promise, robustness, scaling, smoke)",
+            "unknown suite 'nosuch' (valid: all-robots, arms, default, paper, promise, robustness, scaling, smoke)",
         ),
         (["run", "--suite", "smok"], "Did you mean 'smoke'?"),
         (["run", "--suite", "smoke", "--robot", "panda"], "no cells to run"),
