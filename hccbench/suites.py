@@ -266,11 +266,14 @@ DEFAULT_STACKS: tuple[SuiteEntry, ...] = (
     SuiteEntry(
         "dipc_paper",
         # cs-weighted: the ablation (one SDP, summed costs, no hierarchy) shows what the hierarchy is worth
-        (*DEFAULT_BASELINES, _c("hcc"), DEFAULT_HCC, _c("cs-weighted")),
+        # hcc-mpc: the receding-horizon execution of the same problem (re-solves every 5 steps; docs/method.md D16)
+        (*DEFAULT_BASELINES, _c("hcc"), DEFAULT_HCC, _c("hcc-mpc"), _c("cs-weighted")),
         samples=1000,
         seeds=(0, 1, 2),
     ),
-    SuiteEntry("panda_reach", (*DEFAULT_BASELINES, DEFAULT_HCC), samples=200, seeds=(0, 1), optional=True),
+    SuiteEntry(
+        "panda_reach", (*DEFAULT_BASELINES, DEFAULT_HCC, _c("hcc-mpc")), samples=200, seeds=(0, 1), optional=True
+    ),
     SuiteEntry("ur5_reach", (*DEFAULT_BASELINES, DEFAULT_HCC), samples=200, seeds=(0, 1), optional=True),
 )
 
@@ -279,8 +282,8 @@ def default_suite() -> Suite:
     """The ``default`` suite (``hccbench run``): a cross-section, every stack at its own horizon."""
     return Suite(
         "default",
-        f"cross-section at each stack's own horizon: DIPC (osc, hqp, hcc, {DEFAULT_HCC_NAME}, cs-weighted), Panda "
-        f"and UR5 (osc, hqp, {DEFAULT_HCC_NAME}); clarabel",
+        f"cross-section at each stack's own horizon: DIPC (osc, hqp, hcc, {DEFAULT_HCC_NAME}, hcc-mpc, cs-weighted), "
+        f"Panda (osc, hqp, {DEFAULT_HCC_NAME}, hcc-mpc) and UR5 (osc, hqp, {DEFAULT_HCC_NAME}); clarabel",
         DEFAULT_STACKS,
         (*DEFAULT_BASELINES, DEFAULT_HCC),
     )
