@@ -116,16 +116,37 @@ def orientation_quantities(
     E = R_ref.T @ R
     theta = np.asarray(pin.log3(E))
     Jl = pin.Jlog3(E)
-    beta, dbeta_t = log3_beta(float(np.linalg.norm(theta)))
     thd = Jl @ omega
-    tw = np.cross(theta, omega)
-    drift = (
-        Jl @ alpha
-        + 0.5 * np.cross(thd, omega)
-        + beta * (np.cross(thd, tw) + np.cross(theta, np.cross(thd, omega)))
-        + dbeta_t * float(theta @ thd) * np.cross(theta, tw)
-    )
+    drift = Jl @ alpha + jlog3_derivative(theta, thd, omega[:, None])[:, 0]
     return theta, Jl @ J_local, drift
+
+
+def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """``a × b`` of a 3-vector ``a`` with the columns of ``b`` (3, k) (np.cross's generality costs ~50 µs a call)."""
+    return np.stack([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]])
+
+
+def _cross_cols(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Column-wise ``a_j × b_j`` of two (3, k) arrays."""
+    return np.stack([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]])
+
+
+def jlog3_derivative(theta: np.ndarray, delta: np.ndarray, omega: np.ndarray) -> np.ndarray:
+    """Directional derivative ``(d/dε) Jlog3(θ + ε δ) ω`` at ``ε = 0`` (rad/s), for columns ``ω`` (3, k).
+
+    With ``Jlog3(θ) = I + ½[θ]× + β(t)[θ]×²``, ``t = ‖θ‖`` (:func:`log3_beta`)::
+
+        d/dε Jlog3 ω = ½ δ × ω + β (δ × (θ × ω) + θ × (δ × ω)) + (β'(t)/t)(θᵀδ) θ × (θ × ω).
+
+    ``δ = θ̇`` gives the drift term of :func:`orientation_quantities`; ``δ = ∂θ/∂q_j`` the ``q_j``-derivative
+    of ``θ̇ = Jlog3(θ) ω`` at fixed ``ω`` (:meth:`Robot.task_output_jacobians`). ``δ`` is (3,) or (3, k)
+    (one direction per column of ``ω``).
+    """
+    beta, dbeta_t = log3_beta(float(np.linalg.norm(theta)))
+    d = np.broadcast_to(delta.reshape(3, -1), omega.shape)
+    tw = _cross(theta, omega)
+    dw = _cross_cols(d, omega)
+    return 0.5 * dw + beta * (_cross_cols(d, tw) + _cross(theta, dw)) + dbeta_t * (theta @ d) * _cross(theta, tw)
 
 
 def parse_axes(axes: str | list[str]) -> tuple[int, ...]:
@@ -307,6 +328,66 @@ class Robot:
                 out.append((com, J, acom))
             else:  # pragma: no cover - guarded by the task loader
                 raise UsageError(f"unknown task map kind '{s.kind}' (valid: {', '.join(MAP_KINDS)})")
+        return out
+
+    def task_output_jacobians(self, q: np.ndarray, v: np.ndarray, specs: list[TaskMapSpec]) -> list[np.ndarray]:
+        """Analytic ``G = ∂h/∂x`` (S-3) of several task maps at one state, from one kinematics-derivatives pass.
+
+        ``h(x) = [g(q); J(q) v]``, ``G = [[J, 0], [∂(J v)/∂q, J]]`` with ``∂(J v)/∂q`` from Pinocchio's
+        ``computeForwardKinematicsDerivatives`` (no finite differences; :meth:`task_output_jacobian` is the
+        finite-difference reference, they agree to about 1e-8, tested):
+
+        * frame: ``∂ṗ/∂q = ∂v/∂q + ω × J_p`` (Pinocchio's ``LOCAL_WORLD_ALIGNED`` velocity derivative is that of the
+          spatial velocity; the frame origin's velocity adds ``ω × J_p``);
+        * orientation: ``θ̇ = Jlog3(θ) ω`` (LOCAL ``ω``), ``∂θ̇/∂q_j = (d Jlog3[∂θ/∂q_j]) ω + Jlog3 ∂ω/∂q_j``
+          (:func:`jlog3_derivative`);
+        * centre of mass: ``∂v_com/∂q`` (``getCenterOfMassVelocityDerivatives``);
+        * joint coordinates: zero.
+
+        Returns:
+            One ``(2 n_i, 2 n)`` matrix per spec.
+        """
+        model, data, n = self.model, self.data, self.n
+        zero = np.zeros(n)
+        quant = self.task_quantities(q, v, specs)
+        if any(s.kind in ("frame", "orientation") for s in specs):
+            pin.computeForwardKinematicsDerivatives(model, data, q, v, zero)
+            pin.updateFramePlacements(model, data)
+        out = []
+        for s, (_, J, _) in zip(specs, quant, strict=True):
+            ax = list(s.axes)
+            if s.kind == "joint":
+                dJv = np.zeros((len(s.joints), n))
+            elif s.kind == "frame":
+                fid = self.frame_id(s.target)
+                dv_dq, _ = pin.getFrameVelocityDerivatives(model, data, fid, _LWA)
+                J6 = pin.getFrameJacobian(model, data, fid, _LWA)
+                omega = J6[3:] @ v
+                dJv = (np.asarray(dv_dq)[:3] + _cross(omega, J6[:3]))[ax]
+            elif s.kind == "orientation":
+                fid = self.frame_id(s.target)
+                dv_dq, _ = pin.getFrameVelocityDerivatives(model, data, fid, _LOCAL)
+                J_ang = pin.getFrameJacobian(model, data, fid, _LOCAL)[3:]
+                E = s.reference_rotation().T @ data.oMf[fid].rotation
+                theta = np.asarray(pin.log3(E))
+                Jl = pin.Jlog3(E)
+                omega = J_ang @ v
+                dtheta = Jl @ J_ang  # ∂θ/∂q (3, n)
+                dJv = (jlog3_derivative(theta, dtheta, np.repeat(omega[:, None], n, 1)) + Jl @ np.asarray(dv_dq)[3:])[
+                    ax
+                ]
+            elif s.kind == "com":
+                pin.centerOfMass(model, data, q, v, zero)
+                pin.computeForwardKinematicsDerivatives(model, data, q, v, zero)
+                dJv = np.asarray(pin.getCenterOfMassVelocityDerivatives(model, data))[ax]
+            else:  # pragma: no cover - guarded by the task loader
+                raise UsageError(f"unknown task map kind '{s.kind}' (valid: {', '.join(MAP_KINDS)})")
+            ni = J.shape[0]
+            G = np.zeros((2 * ni, 2 * n))
+            G[:ni, :n] = J
+            G[ni:, :n] = dJv
+            G[ni:, n:] = J
+            out.append(G)
         return out
 
     def frame_rotation(self, q: np.ndarray, name: str) -> np.ndarray:

@@ -149,6 +149,19 @@ def test_output_jacobian_fd(robot: Robot) -> None:
             assert_close(G, G_fd, f"{robot.name} {spec.label()} G")
 
 
+def test_output_jacobians_analytic_equal_fd(robot: Robot) -> None:
+    """The analytic G of every task-map kind (one kinematics-derivatives pass, used by the HCC linearisation)
+    against central differences of h(x) and against the finite-difference ``task_output_jacobian``."""
+    for q, v in random_states(robot, seed=6):
+        x = np.concatenate([q, v])
+        specs = task_specs(robot, q)
+        for spec, G in zip(specs, robot.task_output_jacobians(q, v, specs), strict=True):
+            assert G.shape == (2 * spec.dim, 2 * robot.n)
+            G_fd = central_jacobian(lambda xx, s=spec: h_of_x(robot, xx, s), x, FD_STEP_X)
+            assert_close(G, G_fd, f"{robot.name} {spec.label()} analytic G")
+            assert_close(G, robot.task_output_jacobian(q, v, spec), f"{robot.name} {spec.label()} G vs FD block")
+
+
 def test_output_jacobian_analytic_frames(robot: Robot) -> None:
     """The ∂(J q̇)/∂q block of G against Pinocchio's analytic velocity derivatives.
 

@@ -41,27 +41,39 @@ class Scenario(Protocol):
 
 
 def task_output_maps(robot: Robot, X: np.ndarray, spec: TaskMapSpec) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Task output Jacobians along a trajectory (S-3).
+    """Task output Jacobians along a trajectory (S-3) of one task map (:func:`output_maps` for one spec)."""
+    return output_maps(robot, X, [spec])[0]
 
-    ``G_τ = ∂h/∂x (x^d_τ) = [[J, 0], [∂(J q̇)/∂q, J]]``, ``h(x) = [g(q); J(q) q̇]``.
+
+def output_maps(
+    robot: Robot, X: np.ndarray, specs: list[TaskMapSpec]
+) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    """Task output Jacobians of several task maps along a trajectory (S-3), one kinematics pass per stage.
+
+    ``G_τ = ∂h/∂x (x^d_τ) = [[J, 0], [∂(J q̇)/∂q, J]]``, ``h(x) = [g(q); J(q) q̇]``, with the analytic derivative
+    of :meth:`hccbench.robot.Robot.task_output_jacobians` (issue 13: the finite differences of ``J q̇`` cost
+    ``2n + 1`` kinematics passes per stage and task and were most of the Panda's preparation).
 
     Args:
         robot: Robot model.
         X: States (N+1, 2n).
-        spec: Task map.
+        specs: Task maps.
 
     Returns:
-        ``G`` (N+1, 2n_i, 2n), the reference task state ``h(x^d_τ)`` (N+1, 2n_i) and ``J`` (N+1, n_i, n).
+        Per spec: ``G`` (N+1, 2n_i, 2n), the reference task state ``h(x^d_τ)`` (N+1, 2n_i) and ``J`` (N+1, n_i, n).
     """
     n = robot.n
-    Gs, hs, Js = [], [], []
+    Gs: list[list[np.ndarray]] = [[] for _ in specs]
+    hs: list[list[np.ndarray]] = [[] for _ in specs]
+    Js: list[list[np.ndarray]] = [[] for _ in specs]
     for x in X:
         q, v = x[:n], x[n:]
-        g, J, _ = robot.task_quantities(q, v, [spec])[0]
-        Gs.append(robot.task_output_jacobian(q, v, spec))
-        hs.append(np.concatenate([g, J @ v]))
-        Js.append(J)
-    return np.asarray(Gs), np.asarray(hs), np.asarray(Js)
+        quant = robot.task_quantities(q, v, specs)
+        for k, (G, (g, J, _)) in enumerate(zip(robot.task_output_jacobians(q, v, specs), quant, strict=True)):
+            Gs[k].append(G)
+            hs[k].append(np.concatenate([g, J @ v]))
+            Js[k].append(J)
+    return [(np.asarray(G), np.asarray(h), np.asarray(J)) for G, h, J in zip(Gs, hs, Js, strict=True)]
 
 
 def nullspace_bases(robot: Robot, X: np.ndarray, J_higher: list[np.ndarray]) -> tuple[np.ndarray, ...]:
@@ -124,7 +136,7 @@ def terminal_noise_floors(scenario: Scenario) -> list[np.ndarray]:
     D = C @ C.T
     out = []
     for t in scenario.stack.tasks:
-        G = scenario.robot.task_output_jacobian(X[N, :n], X[N, n:], t.map)[: t.dim]
+        G = scenario.robot.task_output_jacobians(X[N, :n], X[N, n:], [t.map])[0][: t.dim]
         out.append(G @ D @ G.T)
     return out
 
@@ -217,7 +229,7 @@ def problem(
     model = linear_model(scenario, X, U, x0, x0_cov)
     X = model.x_ref
     assert X is not None
-    outs = [task_output_maps(robot, X, t.map) for t in stack.tasks]
+    outs = output_maps(robot, X, [t.map for t in stack.tasks])
     chances = stack_specs(stack, cfg, horizon=model.N)
     # the reference's terminal task positions (also when re-linearised about another trajectory)
     targets = terminal_targets(scenario, cfg, [h for _, h, _ in outs] if X_given is None else None)

@@ -54,6 +54,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from hccbench.hcc import sweep
 from hccbench.hcc.bounds import level_bounds
 from hccbench.hcc.model import Problem
 from hccbench.hcc.perstage.system import TaskSystem
@@ -212,6 +213,7 @@ class _Group:
     H: np.ndarray
     HtH: np.ndarray | None
     sl: slice
+    unique: bool = False  # no two bounds of the group at one stage: Q[stages] += X instead of np.add.at
 
 
 class DualProblem:
@@ -255,7 +257,8 @@ class DualProblem:
             H = np.stack([bounds[j].H for j in js])
             HtH = np.einsum("gka,gkb->gab", H, H) if kind == "trace" else None
             n = len(js) * d * d
-            g = _Group(kind, d, np.asarray(js), np.asarray([bounds[j].stage for j in js]), H, HtH, slice(off, off + n))
+            stages = np.asarray([bounds[j].stage for j in js])
+            g = _Group(kind, d, np.asarray(js), stages, H, HtH, slice(off, off + n), len(set(stages)) == len(js))
             for q, j in enumerate(js):
                 self.where[j] = (len(self.groups), q)
             self.groups.append(g)
@@ -265,11 +268,17 @@ class DualProblem:
             self.in_off = np.concatenate([[0], np.cumsum([h.shape[0] for h in self.inputs.h])]).astype(int) + off
             off += self.inputs.rows
         self.nx = off
-        J0, _, _ = lqr_sweep(self.A, self.B, self.Q, R, self.Sigma0, self.D)
+        self.D3 = np.ascontiguousarray(self.D)
+        self.compiled = sweep.available()
+        if self.compiled:  # packed stage data of the compiled sweep (hccbench.hcc.sweep), B fixed for the level
+            self.Bs, self.Rs, _, self.widths = sweep.pack(self.B, R, None, self.A.shape[1])
+            self.Ns0 = np.zeros_like(self.Bs)
+        J0, _, _ = self._sweep(self.Q, R, None)
         self.J0 = float(J0) if J0 > 0 else 1.0
         self.ls = self.J0  # Λ = J_0 · L Lᵀ: the factors are O(1) whatever the cost's units
         self.last: tuple[np.ndarray, float, list[np.ndarray], np.ndarray] | None = None
         self.last_tr = self.last_J = 0.0
+        self.last_vals: list[np.ndarray] = []
 
     # -- coordinates
     def _factors(self, x: np.ndarray, inputs: bool = False) -> list[np.ndarray]:
@@ -358,9 +367,13 @@ class DualProblem:
             tr += float(np.einsum("gii->", lam))
             if g.kind == "trace":
                 assert g.HtH is not None
-                np.add.at(Qt, g.stages, lam[:, 0, 0][:, None, None] * g.HtH)
+                add = lam[:, 0, 0][:, None, None] * g.HtH
             else:
-                np.add.at(Qt, g.stages, np.swapaxes(g.H, 1, 2) @ lam @ g.H)
+                add = np.swapaxes(g.H, 1, 2) @ lam @ g.H
+            if g.unique:
+                Qt[g.stages] += add
+            else:
+                np.add.at(Qt, g.stages, add)
         R, Nx = self.R, None
         if self.inputs is not None:
             R, Nx = list(self.R), [None] * len(self.R)
@@ -373,9 +386,23 @@ class DualProblem:
                 Qt[t] += h.T @ (nu * h)
                 R[t] = R[t] + a.T @ (nu * a)
                 Nx[t] = h.T @ (nu * a)
-        V, K, S = lqr_sweep(self.A, self.B, Qt, R, self.Sigma0, self.D, self.AB, Nx)
+        V, K, S = self._sweep(Qt, R, Nx)
         self.nevals += 1
         return V, tr, K, S, self._values(S, K)
+
+    def _sweep(
+        self, Qt: np.ndarray, R: list[np.ndarray], Nx: list[np.ndarray | None] | None
+    ) -> tuple[float, list[np.ndarray], np.ndarray]:
+        """``(V, K, Σ)`` of :func:`hccbench.hcc.riccati.lqr_sweep`, by the compiled sweep when available."""
+        if self.compiled:
+            if Nx is None:
+                Rs, Ns = self.Rs, self.Ns0
+            else:
+                _, Rs, Ns, _ = sweep.pack(self.B, R, Nx, self.A.shape[1])
+            out = sweep.lqr_sweep_packed(self.A, self.Bs, Qt, Rs, Ns, self.Sigma0, self.D3, self.widths)
+            if out is not None:
+                return out
+        return lqr_sweep(self.A, self.B, Qt, R, self.Sigma0, self.D, self.AB, Nx)
 
     def fun(self, x: np.ndarray) -> tuple[float, np.ndarray]:
         """``f(x) = −g_δ(J_0 L Lᵀ)/J_0`` and its gradient ``−2 (H Σ Hᵀ − (1−δ) I) L`` per block."""
@@ -393,14 +420,23 @@ class DualProblem:
             for L, C in zip(self._factors(x, inputs=True), vals)
         )
         self.last = (x.copy(), V - tr, K, S)
+        self.last_vals = vals
         self.last_tr, self.last_J = tr, V - lagr
         return -(V - rhs * tr) / self.J0, grad
 
     def violation(self, S: np.ndarray, K: list[np.ndarray] | None = None) -> float:
-        """Largest ``λ_max(H Σ Hᵀ) − 1`` (trace: ``tr − 1``; input rows: variance − 1) over the bounds (unbacked)."""
+        """Largest ``λ_max(H Σ Hᵀ) − 1`` (trace: ``tr − 1``; input rows: variance − 1) over the bounds (unbacked).
+
+        At the last evaluated point (``S``, ``K`` of :attr:`last`) the constraint values of that evaluation are
+        reused; 1 x 1 values need no eigenvalue solve.
+        """
+        vals = self.last_vals if self.last is not None and S is self.last[3] else self._values(S, K)
         v = -np.inf
-        for C in self._values(S, K):
-            v = max(v, float(np.linalg.eigvalsh(C)[:, -1].max()) - 1.0)
+        for C in vals:
+            if not C.shape[0]:
+                continue
+            top = C[:, 0, 0] if C.shape[1] == 1 else np.linalg.eigvalsh(C)[:, -1]
+            v = max(v, float(top.max()) - 1.0)
         return float(v)
 
 

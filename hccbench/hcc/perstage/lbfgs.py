@@ -13,7 +13,7 @@ import numpy as np
 from scipy.linalg import solve_triangular
 
 
-def _two_loop(g: np.ndarray, S: np.ndarray, Y: np.ndarray, SY: np.ndarray) -> np.ndarray:
+def _two_loop(g: np.ndarray, Sb: np.ndarray, Yb: np.ndarray, k: int, order: np.ndarray, SY: np.ndarray) -> np.ndarray:
     """``H g`` of the L-BFGS two-loop recursion, written with the k x k matrix ``SY = S Yᵀ`` (rows = pairs).
 
     First loop ``a_i = ρ_i s_iᵀ(g − Σ_{j>i} a_j y_j)`` is the upper-triangular system
@@ -21,13 +21,23 @@ def _two_loop(g: np.ndarray, S: np.ndarray, Y: np.ndarray, SY: np.ndarray) -> np
     loop ``c_i = a_i − ρ_i y_iᵀ(r_0 + Σ_{j<i} c_j s_j)`` is the lower-triangular system
     ``(diag(SY) + tril(SYᵀ, −1)) c = diag(SY) a − Y r_0``, and ``H g = r_0 + Sᵀ c`` (six matrix-vector
     products instead of 4k vector operations).
+
+    The pairs are stored in the rows ``0..k−1`` of the ring buffers ``Sb``, ``Yb``; ``order[i]`` is the row of the
+    ``i``-th oldest pair and ``SY`` is in that (chronological) order. The large products run on the buffers in
+    storage order (no copy of the ``k x n`` memory); only k-vectors are permuted.
     """
+    S, Y = Sb[:k], Yb[:k]
     dg = np.diag(SY)
-    a = solve_triangular(np.triu(SY), S @ g, lower=False, check_finite=False)
-    gamma = float(dg[-1]) / float(Y[-1] @ Y[-1])
-    r0 = gamma * (g - Y.T @ a)
-    c = solve_triangular(np.tril(SY.T), dg * a - Y @ r0, lower=True, check_finite=False)
-    return r0 + S.T @ c
+    a = solve_triangular(np.triu(SY), (S @ g)[order], lower=False, check_finite=False)
+    y_last = Y[order[-1]]
+    gamma = float(dg[-1]) / float(y_last @ y_last)
+    a_st = np.empty(k)
+    a_st[order] = a
+    r0 = gamma * (g - Y.T @ a_st)
+    c = solve_triangular(np.tril(SY.T), dg * a - (Y @ r0)[order], lower=True, check_finite=False)
+    c_st = np.empty(k)
+    c_st[order] = c
+    return r0 + S.T @ c_st
 
 
 def lbfgs(
@@ -53,13 +63,18 @@ def lbfgs(
     f, g = fun(x)
     nev = 1
     n = x.shape[0]
-    S = np.empty((0, n))
-    Y = np.empty((0, n))
+    # the pairs live in preallocated (memory, n) ring buffers (row order[i] holds the i-th oldest pair): a new pair
+    # overwrites the oldest row instead of re-stacking the whole memory (which copied memory x n floats per step;
+    # 20 MB per step on the 40k multipliers of talos_upper_reach's posture level)
+    Sb = np.empty((memory, n))
+    Yb = np.empty((memory, n))
     SY = np.empty((0, 0))
+    order = np.zeros(0, dtype=int)
+    k = 0
     it = 0
     while nev < max_evals:
-        if S.shape[0]:
-            d = -_two_loop(g, S, Y, SY)
+        if k:
+            d = -_two_loop(g, Sb, Yb, k, order, SY)
         else:
             gn = float(np.linalg.norm(g))
             if gn == 0.0:
@@ -67,7 +82,7 @@ def lbfgs(
             d = -g * min(1.0, 1.0 / gn)
         gd = float(g @ d)
         if not gd < 0.0:  # not a descent direction: restart from the scaled gradient
-            S, Y, SY = S[:0], Y[:0], SY[:0, :0]
+            k, SY, order = 0, SY[:0, :0], order[:0]
             d = -g * min(1.0, 1.0 / max(float(np.linalg.norm(g)), 1e-300))
             gd = float(g @ d)
         step = 1.0
@@ -93,13 +108,19 @@ def lbfgs(
         sv, yv = xn - x, gn_ - g
         sy = float(sv @ yv)
         if sy > 1e-12 * float(np.linalg.norm(sv) * np.linalg.norm(yv)):
-            k = S.shape[0]
-            keep = slice(1, None) if k >= memory else slice(None)
-            S, Y = np.vstack([S[keep], sv]), np.vstack([Y[keep], yv])
-            new = np.zeros((S.shape[0], S.shape[0]))
-            new[:-1, :-1] = SY[keep, keep]
-            new[:-1, -1] = S[:-1] @ yv
-            new[-1, :] = Y @ sv
+            if k >= memory:  # overwrite the oldest pair's row
+                slot = int(order[0])
+                order = np.append(order[1:], slot)
+                SY = SY[1:, 1:]
+            else:
+                slot = k
+                order = np.append(order, slot)
+                k += 1
+            Sb[slot], Yb[slot] = sv, yv
+            new = np.empty((k, k))
+            new[:-1, :-1] = SY
+            new[:-1, -1] = (Sb[:k] @ yv)[order[:-1]]
+            new[-1, :] = (Yb[:k] @ sv)[order]
             SY = new
         x, f, g = xn, fn, gn_
         it += 1
