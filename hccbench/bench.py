@@ -151,6 +151,7 @@ def summarize(data: dict[str, Any]) -> str:
     for k, v in sorted(versions.items()):
         lines.append(f"| {k} | {v} |")
     lines.append("")
+    lines += rt_section(data)
     lines += targets_section(data)
     lines += sdp_section(data)
     lines += slopes_section(data)
@@ -370,6 +371,135 @@ def targets_section(data: dict[str, Any]) -> list[str]:
                 "```",
                 "",
             ]
+    return out
+
+
+# issue 13: CPU-median targets of the real-time core (seconds) and the ratio to cvxpy+Clarabel
+RT_COLD = {"dipc_paper": 0.050, "panda_reach": 0.025, "talos_upper_reach": 0.5}
+RT_RESOLVE_P99 = {"dipc_paper": 0.005, "panda_reach": 0.010}
+RT_RATIO = 25.0
+RT_WHY = {
+    "cold": (
+        "the dual method needs tens to hundreds of evaluations (L-BFGS on the factored multipliers; counts in "
+        "the details), and each evaluation still carries the Python work around the compiled sweep (bound "
+        "assembly, constraint values, the L-BFGS step): see the profile."
+    ),
+    "resolve": (
+        "a warm start puts the multipliers near the optimum but L-BFGS starts with an empty memory, so the "
+        "certificate still takes several evaluations per level, each with its Python overhead."
+    ),
+    "ratio": "the ratio is bounded by the cold solve's time (above) against cvxpy+Clarabel's, measured in this run.",
+}
+
+
+def _rt(data: dict[str, Any], kind: str) -> dict[str, dict]:
+    return {b["extra_info"]["case"]: b for b in _find(data, rt=kind) if "case" in b["extra_info"]}
+
+
+def rt_section(data: dict[str, Any]) -> list[str]:
+    """Issue 13's targets table: cold and warm solve times, re-solve percentiles, ratio, JIT, Monte-Carlo row."""
+    cold, res, cvx = _rt(data, "cold"), _rt(data, "resolve"), _rt(data, "cvxpy")
+    jit = _find(data, rt="jit")
+    if not (cold or res or cvx or jit):
+        return []
+    rows: list[tuple[str, str, str, str]] = []
+    missed: list[tuple[str, str, dict | None]] = []
+
+    def judge(label: str, value: float, limit: float, unit: str, why: str, b: dict | None, higher: bool = False):
+        ok = value >= limit if higher else value <= limit
+        by = f"x{value / limit:.2f} of the target" if higher else f"{value / limit:.2f} x the limit"
+        if not ok:
+            by += f" (needs x{(limit / value if higher else value / limit):.1f} more)"
+            missed.append((label, why, b))
+        rows.append((label, unit, "met" if ok else "**missed**", by))
+
+    for case, limit in RT_COLD.items():
+        label = f"{case}: cold solve (hcc-fast prepare) <= {limit * 1e3:g} ms"
+        b = cold.get(case)
+        if b is None or b["extra_info"].get("status") != "ok":
+            rows.append((label, "not measured in this run" if b is None else f"status {b['extra_info']['status']}",
+                         "-", ""))  # fmt: skip
+            continue
+        med = b["stats"]["median"]
+        judge(label, med, limit, f"{_secs(med)} CPU (IQR {_secs(b['stats']['iqr'])})", "cold", b)
+    for case, limit in RT_RESOLVE_P99.items():
+        label = f"{case}: warm receding-horizon re-solve p99 <= {limit * 1e3:g} ms"
+        b = res.get(case)
+        if b is None:
+            rows.append((label, "not measured in this run", "-", ""))
+            continue
+        ei = b["extra_info"]
+        judge(label, ei["p99"], limit, f"p99 {_secs(ei['p99'])}, p50 {_secs(ei['p50'])} ({ei['samples']} solves)",
+              "resolve", b)  # fmt: skip
+    for case in sorted(set(cold) & set(cvx)):
+        c, v = cold[case], cvx[case]
+        if c["extra_info"].get("status") != "ok" or v["extra_info"].get("status") != "ok":
+            continue
+        ratio = v["stats"]["median"] / c["stats"]["median"]
+        judge(f"{case}: cvxpy+Clarabel (hcc-sf, same problem) / hcc-fast cold >= {RT_RATIO:g}", ratio, RT_RATIO,
+              f"x{ratio:.1f} ({_secs(v['stats']['median'])} / {_secs(c['stats']['median'])})", "ratio", None,
+              higher=True)  # fmt: skip
+    rows.append(
+        (
+            "Monte-Carlo throughput with receding-horizon execution (hcc-mpc)",
+            "**not measured: hcc-mpc not on this branch**",
+            "-",
+            "",
+        )
+    )
+    out = [
+        "## Real-time core (issue 13)",
+        "",
+        "CPU medians of one run. Cold = the whole `prepare` of `hcc-fast` (linearisation, every level's dual solve, "
+        "checks) after one warm-up call. Re-solve = the receding-horizon solve at steps 1..K from the reference "
+        "state, warm-started from the previous step's multipliers shifted one stage (problem built beforehand; its "
+        "build median is given). Ratio = `hcc-sf` through `cvxpy:CLARABEL` on the same scenario over the cold "
+        "median, same run.",
+        "",
+        "| target | measured | status | by how much |",
+        "|---|---|---|---|",
+    ]
+    out += [f"| {a} | {b} | {c} | {d} |" for a, b, c, d in rows]
+    out.append("")
+    if cold:
+        out += [
+            "| case | cold median | IQR | linearisation | dual evaluations per level | duality gap per level | sweep |",
+            "|---|---|---|---|---|---|---|",
+        ]
+        for case, b in cold.items():
+            ei = b["extra_info"]
+            gaps = ", ".join(f"{g:.1e}" for g in ei.get("dual_gap") or [] if g is not None)
+            out.append(
+                f"| {case} | {_secs(b['stats']['median'])} | {_secs(b['stats']['iqr'])} | "
+                f"{_secs(ei.get('model_time', math.nan))} | {ei.get('evaluations')} | {gaps} | {ei.get('sweep')} |"
+            )
+        out.append("")
+    if res:
+        out += [
+            "| case | steps | p50 | p99 | max | cold solve, same steps (median) | problem build (median) "
+            "| evaluations per re-solve (median) |",
+            "|---|---|---|---|---|---|---|---|",
+        ]
+        for case, b in res.items():
+            ei = b["extra_info"]
+            out.append(
+                f"| {case} | {ei['steps']} | {_secs(ei['p50'])} | {_secs(ei['p99'])} | {_secs(ei['max'])} | "
+                f"{_secs(ei['cold_same_steps_median'])} | {_secs(ei['build_median'])} | {ei['evaluations_median']} |"
+            )
+        out.append("")
+    for b in jit:
+        ei = b["extra_info"]
+        out += [
+            f"JIT (numba, `cache=True`): compile {ei['compile_s']:.2f} s in a fresh process with an empty cache, "
+            f"{ei['cached_load_s'] * 1e3:.0f} ms to load from the cache; neither is in the cold figures (the "
+            "benchmark's warm-up call takes it).",
+            "",
+        ]
+    for label, why, b in missed:
+        out += [f"### Missed: {label}", "", "Why: " + RT_WHY[why], ""]
+        prof = (b or {}).get("extra_info", {}).get("profile")
+        if prof:
+            out += ["Profile of one more call (cProfile, own time):", "", "```", prof, "```", ""]
     return out
 
 

@@ -85,3 +85,44 @@ def test_summary_refuses_a_modified_checkout_unless_allowed(tmp_path: Path, caps
         probe.unlink()
     readme = (tmp_path / "README.md").read_text()
     assert "— (inaccurate)" in readme and "27.0356" not in readme
+
+
+def rt_row(kind: str, case: str, median: float, **extra) -> dict:
+    """One bench_rt.py entry."""
+    stats = {"median": median, "iqr": 0.0, "min": median, "max": median, "rounds": 3}
+    ei = {"rt": kind, "case": case, "status": "ok", **extra}
+    return {"group": f"rt {kind}", "name": f"test_rt_{kind}[{case}]", "fullname": "x", "extra_info": ei, "stats": stats}
+
+
+def test_rt_targets_say_met_missed_and_by_how_much():
+    """Issue 13's table: a cold median of 0.1 s against 50 ms is missed by 2x, 20 ms against 25 ms is met, the
+    ratio is cvxpy's median over the cold one, and the receding-horizon Monte-Carlo row says it is not measured."""
+    data = {
+        "benchmarks": [
+            rt_row("cold", "dipc_paper", 0.1, evaluations=[50, 200], dual_gap=[1e-7, 1e-6], profile="PROFILE-TEXT"),
+            rt_row("cold", "panda_reach", 0.02, evaluations=[10], dual_gap=[1e-8]),
+            rt_row("cvxpy", "dipc_paper", 1.0),
+            rt_row(
+                "resolve",
+                "dipc_paper",
+                0.1,
+                p50=0.002,
+                p99=0.004,
+                max=0.005,
+                samples=60,
+                steps=20,
+                cold_same_steps_median=0.05,
+                build_median=0.01,
+                evaluations_median=12,
+            ),  # fmt: skip
+        ]
+    }
+    text = "\n".join(bench.rt_section(data))
+    assert "| dipc_paper: cold solve (hcc-fast prepare) <= 50 ms | 100.00 ms CPU" in text
+    assert "**missed** | 2.00 x the limit (needs x2.0 more)" in text
+    assert "| panda_reach: cold solve (hcc-fast prepare) <= 25 ms | 20.00 ms CPU (IQR 0.0 µs) | met | 0.80 x" in text
+    assert "x10.0 (1.00 s / 100.00 ms) | **missed** | x0.40 of the target" in text
+    assert "re-solve p99 <= 5 ms | p99 4.00 ms, p50 2.00 ms (60 solves) | met" in text
+    assert "not measured: hcc-mpc not on this branch" in text
+    assert "### Missed: dipc_paper: cold solve" in text and "PROFILE-TEXT" in text
+    assert "talos_upper_reach: cold solve (hcc-fast prepare) <= 500 ms | not measured in this run" in text
