@@ -26,7 +26,7 @@ from hccbench.hcc.perstage import dual_solve as ds
 from hccbench.hcc.perstage.assembly import cost_mats
 from hccbench.hcc.perstage.dual_solve import DualOptions
 from hccbench.hcc.perstage.stack import dual_levels, solve_stack
-from hccbench.hcc.perstage.system import first_system
+from hccbench.hcc.perstage.system import first_system, next_system
 from hccbench.hcc.report import SolveReport
 from hccbench.hcc.riccati import lqr_sweep
 from hccbench.scenario import build_scenario
@@ -108,6 +108,31 @@ def test_compiled_dual_evaluation_equals_numpy(dipc10):
     assert abs(V - V2) <= SWEEP_RTOL * abs(V2) and tr == tr2
     assert max(rel(a, b) for a, b in zip(K, K2, strict=True)) <= SWEEP_RTOL
     assert rel(S, S2) <= SWEEP_RTOL
+
+
+@needs_numba
+def test_compiled_dual_function_equals_numpy(dipc10):
+    """The fully compiled ``f`` and gradient (bound groups and sweep) against the numpy path, on level 2 of the
+    DIPC (three groups: the preserved level-1 bounds and its own) at random factors."""
+    _, problem = dipc10
+    res = solve_stack(problem, dual_levels(), ntasks=1)
+    sys = next_system(problem, 1, res.tasks[0].loop, "state")
+    Q, R = cost_mats(problem, sys, 1)
+    prob = rd.DualProblem(sys, Q, R, rd.task_bounds(problem, 1, sys))
+    assert prob.compiled and prob.all_psd and len(prob.groups) >= 2
+    rng = np.random.default_rng(3)
+    prob.backoff = 1e-3
+    for _ in range(3):
+        x = prob.initial(0.1) + 0.05 * rng.standard_normal(prob.nx)
+        f, g = prob.fun(x)
+        J, tr, vals = prob.last_J, prob.last_tr, prob.last_vals
+        prob.compiled = False
+        f2, g2 = prob.fun(x)
+        prob.compiled = True
+        assert abs(f - f2) <= SWEEP_RTOL * abs(f2)
+        assert rel(g, g2) <= SWEEP_RTOL
+        assert abs(J - prob.last_J) <= SWEEP_RTOL * abs(J) and abs(tr - prob.last_tr) <= SWEEP_RTOL * abs(tr)
+        assert max(rel(a, b) for a, b in zip(vals, prob.last_vals, strict=False)) <= SWEEP_RTOL
 
 
 def test_warm_start_reaches_the_cold_optimum(dipc10):

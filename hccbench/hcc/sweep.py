@@ -179,4 +179,64 @@ def warm_up() -> float:
     Bs, Rs, Ns, w = pack([np.ones((na, p))] * 2, [np.eye(p)] * 2, None, na)
     lqr_sweep_packed(A, Bs, np.eye(na)[None].repeat(3, 0), Rs, Ns, np.eye(na), np.eye(na), w)
     lqr_sweep_packed(A, Bs, np.eye(na)[None].repeat(3, 0), Rs, Ns, np.eye(na), np.eye(na)[None].repeat(2, 0), w)
+    L, H, st = np.ones((1, 1, 1)), np.ones((1, 1, na)), np.zeros(1, dtype=np.int64)
+    group_pre(np.zeros((3, na, na)), L, H, st, 1.0)
+    group_post(np.zeros((3, na, na)), L, H, st, 1.0, 1.0, 1.0)
     return time.perf_counter() - t
+
+
+def _group_pre(Qt, L, H, stages, ls):  # pragma: no cover - compiled
+    """``Q̃_{τ_j} += H_jᵀ Λ_j H_j`` with ``Λ_j = ls · L_j L_jᵀ`` for a group of PSD bounds; returns ``Σ_j tr Λ_j``."""
+    g, d, _ = L.shape
+    tr = 0.0
+    for j in range(g):
+        Lj = L[j]
+        lam = ls * (Lj @ Lj.T)
+        for i in range(d):
+            tr += lam[i, i]
+        Hj = H[j]
+        Qt[stages[j]] += Hj.T @ (lam @ Hj)
+    return tr
+
+
+def _group_post(S, L, H, stages, ls, gscale, rhs):  # pragma: no cover - compiled
+    """A PSD group's values ``C_j = H_j Σ_{τ_j} H_jᵀ``, gradients ``gscale (C_j − rhs I) L_j``, ``Σ_j ⟨Λ_j, C_j⟩``.
+
+    ``Λ_j = ls · L_j L_jᵀ``; ``C_j`` symmetrised as in the numpy path.
+    """
+    g, d, _ = L.shape
+    C = np.empty((g, d, d))
+    G = np.empty((g, d, d))
+    lagr = 0.0
+    for j in range(g):
+        Hj = H[j]
+        Cj = Hj @ (S[stages[j]] @ Hj.T)
+        Cj = 0.5 * (Cj + Cj.T)
+        C[j] = Cj
+        Lj = L[j]
+        LL = Lj @ Lj.T
+        lagr += ls * np.sum(LL * Cj)
+        Gm = Cj.copy()
+        for i in range(d):
+            Gm[i, i] -= rhs
+        G[j] = gscale * (Gm @ Lj)
+    return C, G, lagr
+
+
+_pre = numba.njit(cache=True, nogil=True)(_group_pre) if _HAVE_NUMBA else None
+_post = numba.njit(cache=True, nogil=True)(_group_post) if _HAVE_NUMBA else None
+
+
+def group_pre(Qt: np.ndarray, L: np.ndarray, H: np.ndarray, stages: np.ndarray, ls: float) -> float:
+    """Add a PSD group's multiplier terms to the state weights in place (compiled); ``Σ tr Λ`` of the group."""
+    assert _pre is not None
+    return float(_pre(Qt, L, H, stages, ls))
+
+
+def group_post(
+    S: np.ndarray, L: np.ndarray, H: np.ndarray, stages: np.ndarray, ls: float, gscale: float, rhs: float
+) -> tuple[np.ndarray, np.ndarray, float]:
+    """A PSD group's constraint values, factor gradient and Lagrangian term (compiled, :func:`_group_post`)."""
+    assert _post is not None
+    C, G, lagr = _post(S, L, H, stages, ls, gscale, rhs)
+    return C, G, float(lagr)

@@ -264,6 +264,10 @@ class DualProblem:
             self.groups.append(g)
             off += n
         self.n_state = off
+        for g in self.groups:  # int64 stages and contiguous maps for the compiled kernels
+            g.stages = np.ascontiguousarray(g.stages, dtype=np.int64)
+            g.H = np.ascontiguousarray(g.H, dtype=float)
+        self.all_psd = self.inputs is None and all(g.kind == "psd" for g in self.groups)
         if self.inputs is not None:  # one scalar factor per input row, after the state bounds
             self.in_off = np.concatenate([[0], np.cumsum([h.shape[0] for h in self.inputs.h])]).astype(int) + off
             off += self.inputs.rows
@@ -404,8 +408,37 @@ class DualProblem:
                 return out
         return lqr_sweep(self.A, self.B, Qt, R, self.Sigma0, self.D, self.AB, Nx)
 
+    def _fun_compiled(self, x: np.ndarray) -> tuple[float, np.ndarray]:
+        """:meth:`fun` with the bound groups' work compiled too (no input bounds, every group ``psd``).
+
+        The same arithmetic as :meth:`evaluate_x` + :meth:`fun` (:func:`hccbench.hcc.sweep.group_pre`,
+        :func:`~hccbench.hcc.sweep.group_post`), without a dozen numpy calls per group and evaluation.
+        """
+        Qt = self.Q.copy()
+        Ls = self._factors(x)
+        tr = 0.0
+        for g, L in zip(self.groups, Ls):
+            tr += sweep.group_pre(Qt, L, g.H, g.stages, self.ls)
+        V, K, S = self._sweep(Qt, self.R, None)
+        self.nevals += 1
+        rhs = 1.0 - self.backoff
+        gscale = -2.0 * self.ls / self.J0
+        grad = np.empty_like(x)
+        vals, lagr = [], 0.0
+        for g, L in zip(self.groups, Ls):
+            C, G, lg = sweep.group_post(S, L, g.H, g.stages, self.ls, gscale, rhs)
+            grad[g.sl] = G.ravel()
+            vals.append(C)
+            lagr += lg
+        self.last = (x.copy(), V - tr, K, S)
+        self.last_vals = vals
+        self.last_tr, self.last_J = tr, V - lagr
+        return -(V - rhs * tr) / self.J0, grad
+
     def fun(self, x: np.ndarray) -> tuple[float, np.ndarray]:
         """``f(x) = −g_δ(J_0 L Lᵀ)/J_0`` and its gradient ``−2 (H Σ Hᵀ − (1−δ) I) L`` per block."""
+        if self.compiled and self.all_psd:
+            return self._fun_compiled(x)
         V, tr, K, S, vals = self.evaluate_x(x)
         rhs = 1.0 - self.backoff
         grad = np.empty_like(x)
