@@ -175,3 +175,16 @@ def test_costs_unchanged_by_the_faster_core(case):
         assert lv.name == ref["name"]
         c, gap = lv.checks["exact_cost"], lv.certificates["dual_gap"]
         assert abs(c - ref["exact_cost"]) <= (tol + gap + ref["dual_gap"]) * abs(ref["exact_cost"]), (lv.name, c, ref)
+
+
+def test_max_eigenvalue_skips_only_what_cannot_be_the_maximum():
+    """The pruned maximum equals the plain maximum of every matrix's λ_max, on random stacks with one large entry."""
+    rng = np.random.default_rng(11)
+    for trial in range(20):
+        mats = []
+        for d in (1, 2, 4, 6):
+            X = rng.standard_normal((7, d, d)) * rng.uniform(0.01, 1.0, (7, 1, 1))
+            mats.append(np.einsum("gij,gkj->gik", X, X))
+        mats[trial % 4][trial % 7] *= 5.0  # the maximum somewhere else each time
+        plain = max(float(np.linalg.eigvalsh(C)[:, -1].max()) for C in mats)
+        assert rd.max_eigenvalue(mats) == plain

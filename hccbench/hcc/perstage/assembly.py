@@ -334,7 +334,7 @@ def cost_mats(problem: Problem, sys: TaskSystem, i: int) -> tuple[np.ndarray, li
     """
     lv = problem.levels[i]
     G = outputs(problem, sys, i)
-    Q = np.einsum("tda,de,teb->tab", G, lv.Rx, G)
+    Q = np.swapaxes(G, 1, 2) @ (lv.Rx @ G)  # a 3-operand einsum here cost 5-8 ms per level (unoptimised loops)
     for c in lv.extra_costs:
         if c.on == "state":
             Q = Q + np.stack([sys.E.T @ c.weight(t) @ sys.E for t in range(Q.shape[0])])

@@ -464,13 +464,30 @@ class DualProblem:
         reused; 1 x 1 values need no eigenvalue solve.
         """
         vals = self.last_vals if self.last is not None and S is self.last[3] else self._values(S, K)
-        v = -np.inf
-        for C in vals:
-            if not C.shape[0]:
-                continue
-            top = C[:, 0, 0] if C.shape[1] == 1 else np.linalg.eigvalsh(C)[:, -1]
-            v = max(v, float(top.max()) - 1.0)
-        return float(v)
+        return max_eigenvalue(vals) - 1.0
+
+
+def max_eigenvalue(mats: Sequence[np.ndarray]) -> float:
+    """``max_j λ_max(C_j)`` over stacks of symmetric matrices (g, d, d), with eigenvalue solves only where needed.
+
+    Every ``λ_max(C_j)`` lies in ``[max_i C_j,ii, max_i Σ_k |C_j,ik|]`` (Rayleigh quotient, Gershgorin), so the
+    largest one belongs to a matrix whose Gershgorin bound reaches the largest diagonal entry of all: only those
+    are solved (exactly the same maximum; most bounds are inactive, far inside, and skipped).
+    """
+    mats = [C for C in mats if C.shape[0]]
+    if not mats:
+        return -np.inf
+    lb = max(float(np.einsum("gii->gi", C).max()) for C in mats)
+    best = -np.inf
+    for C in mats:
+        if C.shape[1] == 1:
+            best = max(best, float(C[:, 0, 0].max()))
+            continue
+        ub = np.abs(C).sum(axis=2).max(axis=1)
+        cand = C[ub >= lb]
+        if cand.shape[0]:
+            best = max(best, float(np.linalg.eigvalsh(cand)[:, -1].max()))
+    return best
 
 
 def shift_multipliers(lams: Mapping[str, np.ndarray], k: int) -> dict[str, np.ndarray]:
