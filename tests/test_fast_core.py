@@ -188,3 +188,25 @@ def test_max_eigenvalue_skips_only_what_cannot_be_the_maximum():
         mats[trial % 4][trial % 7] *= 5.0  # the maximum somewhere else each time
         plain = max(float(np.linalg.eigvalsh(C)[:, -1].max()) for C in mats)
         assert rd.max_eigenvalue(mats) == plain
+
+
+def test_compiled_two_loop_equals_the_matrix_form():
+    """The compiled textbook two-loop recursion and the matrix form give the same L-BFGS direction (ring buffers
+    in a rotated order, curvature pairs with sᵀy > 0)."""
+    from hccbench.hcc.perstage import lbfgs as lb
+
+    rng = np.random.default_rng(5)
+    n, memory, k = 40, 8, 8
+    M = rng.standard_normal((n, n))
+    Hs = M @ M.T / n + np.eye(n)  # SPD model Hessian
+    S = rng.standard_normal((k, n))
+    Y = S @ Hs
+    order = np.roll(np.arange(k), 3)  # row order[i] holds the i-th oldest pair
+    Sb, Yb = np.empty((memory, n)), np.empty((memory, n))
+    Sb[order], Yb[order] = S, Y
+    SY = S @ Y.T
+    g = rng.standard_normal(n)
+    ref = lb._two_loop(g, Sb, Yb, k, order, SY)
+    if lb._two_loop_jit is None:
+        pytest.skip("numba not importable")
+    assert rel(lb._two_loop_jit(g, Sb, Yb, k, order, SY), ref) <= 1e-10

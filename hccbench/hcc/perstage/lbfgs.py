@@ -12,6 +12,8 @@ from typing import Any
 import numpy as np
 from scipy.linalg import solve_triangular
 
+from hccbench.hcc import sweep
+
 
 def _two_loop(g: np.ndarray, Sb: np.ndarray, Yb: np.ndarray, k: int, order: np.ndarray, SY: np.ndarray) -> np.ndarray:
     """``H g`` of the L-BFGS two-loop recursion, written with the k x k matrix ``SY = S Yᵀ`` (rows = pairs).
@@ -38,6 +40,41 @@ def _two_loop(g: np.ndarray, Sb: np.ndarray, Yb: np.ndarray, k: int, order: np.n
     c_st = np.empty(k)
     c_st[order] = c
     return r0 + S.T @ c_st
+
+
+def _two_loop_classic(g, Sb, Yb, k, order, SY):  # pragma: no cover - compiled
+    """The textbook two-loop recursion on the ring buffers (rows ``order``), ``ρ_i = 1/SY_ii``, ``γ`` as above."""
+    q = g.copy()
+    a = np.empty(k)
+    for ii in range(k - 1, -1, -1):
+        i = order[ii]
+        a[ii] = np.dot(Sb[i], q) / SY[ii, ii]
+        q -= a[ii] * Yb[i]
+    y = Yb[order[k - 1]]
+    r = (SY[k - 1, k - 1] / np.dot(y, y)) * q
+    for ii in range(k):
+        i = order[ii]
+        b = np.dot(Yb[i], r) / SY[ii, ii]
+        r += (a[ii] - b) * Sb[i]
+    return r
+
+
+try:  # compiled: the matrix form's scipy/numpy calls cost ~0.3 ms per step, a third of a DIPC evaluation
+    import numba
+
+    _two_loop_jit = numba.njit(cache=True, nogil=True)(_two_loop_classic)
+except ImportError:  # pragma: no cover
+    _two_loop_jit = None
+
+
+def two_loop(g: np.ndarray, Sb: np.ndarray, Yb: np.ndarray, k: int, order: np.ndarray, SY: np.ndarray) -> np.ndarray:
+    """``H g``: the compiled textbook recursion when numba is used, else the matrix form :func:`_two_loop`.
+
+    The matrix form is the reference; both are exact forms of the same product (tested).
+    """
+    if _two_loop_jit is not None and sweep.available():
+        return _two_loop_jit(g, Sb, Yb, k, order, SY)
+    return _two_loop(g, Sb, Yb, k, order, SY)
 
 
 def lbfgs(
@@ -69,12 +106,12 @@ def lbfgs(
     Sb = np.empty((memory, n))
     Yb = np.empty((memory, n))
     SY = np.empty((0, 0))
-    order = np.zeros(0, dtype=int)
+    order = np.zeros(0, dtype=np.int64)
     k = 0
     it = 0
     while nev < max_evals:
         if k:
-            d = -_two_loop(g, Sb, Yb, k, order, SY)
+            d = -two_loop(g, Sb, Yb, k, order, SY)
         else:
             gn = float(np.linalg.norm(g))
             if gn == 0.0:
