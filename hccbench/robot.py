@@ -122,13 +122,17 @@ def orientation_quantities(
 
 
 def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """``a × b`` of a 3-vector ``a`` with the columns of ``b`` (3, k) (np.cross's generality costs ~50 µs a call)."""
-    return np.stack([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]])
+    """``a × b`` of a 3-vector ``a`` with the columns of ``b`` (3, k), as ``[a]× b`` (np.cross: ~50 µs a call)."""
+    return np.array([[0.0, -a[2], a[1]], [a[2], 0.0, -a[0]], [-a[1], a[0], 0.0]]) @ b
 
 
 def _cross_cols(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Column-wise ``a_j × b_j`` of two (3, k) arrays."""
-    return np.stack([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]])
+    out = np.empty(b.shape)
+    out[0] = a[1] * b[2] - a[2] * b[1]
+    out[1] = a[2] * b[0] - a[0] * b[2]
+    out[2] = a[0] * b[1] - a[1] * b[0]
+    return out
 
 
 def jlog3_derivative(theta: np.ndarray, delta: np.ndarray, omega: np.ndarray) -> np.ndarray:
@@ -330,7 +334,13 @@ class Robot:
                 raise UsageError(f"unknown task map kind '{s.kind}' (valid: {', '.join(MAP_KINDS)})")
         return out
 
-    def task_output_jacobians(self, q: np.ndarray, v: np.ndarray, specs: list[TaskMapSpec]) -> list[np.ndarray]:
+    def task_output_jacobians(
+        self,
+        q: np.ndarray,
+        v: np.ndarray,
+        specs: list[TaskMapSpec],
+        quant: list[tuple[np.ndarray, np.ndarray, np.ndarray]] | None = None,
+    ) -> list[np.ndarray]:
         """Analytic ``G = ∂h/∂x`` (S-3) of several task maps at one state, from one kinematics-derivatives pass.
 
         ``h(x) = [g(q); J(q) v]``, ``G = [[J, 0], [∂(J v)/∂q, J]]`` with ``∂(J v)/∂q`` from Pinocchio's
@@ -344,12 +354,19 @@ class Robot:
         * centre of mass: ``∂v_com/∂q`` (``getCenterOfMassVelocityDerivatives``);
         * joint coordinates: zero.
 
+        Args:
+            q: Configuration (n,).
+            v: Joint velocity (n,).
+            specs: Task maps.
+            quant: :meth:`task_quantities` at ``(q, v)`` for ``specs`` if already computed.
+
         Returns:
             One ``(2 n_i, 2 n)`` matrix per spec.
         """
         model, data, n = self.model, self.data, self.n
         zero = np.zeros(n)
-        quant = self.task_quantities(q, v, specs)
+        if quant is None:
+            quant = self.task_quantities(q, v, specs)
         if any(s.kind in ("frame", "orientation") for s in specs):
             pin.computeForwardKinematicsDerivatives(model, data, q, v, zero)
             pin.updateFramePlacements(model, data)

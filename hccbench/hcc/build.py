@@ -69,7 +69,7 @@ def output_maps(
     for x in X:
         q, v = x[:n], x[n:]
         quant = robot.task_quantities(q, v, specs)
-        for k, (G, (g, J, _)) in enumerate(zip(robot.task_output_jacobians(q, v, specs), quant, strict=True)):
+        for k, (G, (g, J, _)) in enumerate(zip(robot.task_output_jacobians(q, v, specs, quant), quant, strict=True)):
             Gs[k].append(G)
             hs[k].append(np.concatenate([g, J @ v]))
             Js[k].append(J)
