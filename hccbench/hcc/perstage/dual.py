@@ -470,21 +470,23 @@ class DualProblem:
 def max_eigenvalue(mats: Sequence[np.ndarray]) -> float:
     """``max_j λ_max(C_j)`` over stacks of symmetric matrices (g, d, d), with eigenvalue solves only where needed.
 
-    Every ``λ_max(C_j)`` lies in ``[max_i C_j,ii, max_i Σ_k |C_j,ik|]`` (Rayleigh quotient, Gershgorin), so the
-    largest one belongs to a matrix whose Gershgorin bound reaches the largest diagonal entry of all: only those
-    are solved (exactly the same maximum; most bounds are inactive, far inside, and skipped).
+    Every ``λ_max(C_j)`` lies in ``[max_i C_j,ii, max_i Σ_k |C_j,ik|]`` (Rayleigh quotient, Gershgorin). The matrix
+    with the largest diagonal entry is solved first; its ``λ_max`` is a lower bound of the maximum, and only the
+    matrices whose Gershgorin bound reaches it can hold a larger one (exactly the same maximum; most bounds are
+    inactive, far inside, and skipped).
     """
     mats = [C for C in mats if C.shape[0]]
     if not mats:
         return -np.inf
-    lb = max(float(np.einsum("gii->gi", C).max()) for C in mats)
-    best = -np.inf
+    diag = [np.einsum("gii->gi", C).max(axis=1) for C in mats]
+    k = int(np.argmax([d.max() for d in diag]))
+    j = int(np.argmax(diag[k]))
+    best = float(np.linalg.eigvalsh(mats[k][j])[-1]) if mats[k].shape[1] > 1 else float(mats[k][j, 0, 0])
     for C in mats:
         if C.shape[1] == 1:
             best = max(best, float(C[:, 0, 0].max()))
             continue
-        ub = np.abs(C).sum(axis=2).max(axis=1)
-        cand = C[ub >= lb]
+        cand = C[np.abs(C).sum(axis=2).max(axis=1) >= best]
         if cand.shape[0]:
             best = max(best, float(np.linalg.eigvalsh(cand)[:, -1].max()))
     return best
