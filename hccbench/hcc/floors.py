@@ -87,9 +87,36 @@ def floor_violation(
         name: How the message names level ``k`` (default ``task '<name>'``).
         where: Prefix of the margin's name in the remedy (see :func:`violation`).
     """
-    for b in bounds:
+    clear = _clearly_met(problem, bounds)
+    for b, ok in zip(bounds, clear, strict=True):
+        if ok:
+            continue
         msg = violation(problem, b, where)
         if msg:
             who = name(b.level) if name is not None else f"task '{problem.levels[b.level].name}'"
             return f"{who}: {msg}"
     return ""
+
+
+def _clearly_met(problem: Problem, bounds: list[CovBound]) -> list[bool]:
+    """Per bound: True when a batched evaluation puts the chance floor clearly (1e-9 relative) below its bound.
+
+    One stacked ``eigvalsh`` per group of chance bounds of one level and selector shape instead of one call per
+    bound (issue 13: the per-bound calls were a tenth of a warm re-solve); the others (terminal bounds and any
+    within round-off of their bound) are judged one by one by :func:`violation`, so the result is unchanged.
+    """
+    out = [False] * len(bounds)
+    D = problem.model.D
+    groups: dict[tuple[int, tuple[int, ...], str], list[int]] = {}
+    for j, b in enumerate(bounds):
+        if b.kind == "chance":
+            groups.setdefault((b.level, np.shape(b.rows), b.form), []).append(j)
+    for (level, _, form), js in groups.items():
+        G = problem.levels[level].G
+        PG = np.stack([bounds[j].rows @ G[bounds[j].stage] for j in js])
+        Ds = np.stack([stage(D, bounds[j].stage - 1) for j in js])
+        Sc = PG @ Ds @ np.swapaxes(PG, 1, 2)
+        v = np.einsum("gii->g", Sc) if form == "trace" else np.linalg.eigvalsh(Sc)[:, -1]
+        for j, vj in zip(js, v, strict=True):
+            out[j] = bool(vj <= float(bounds[j].bound) * (1.0 - 1e-9))
+    return out

@@ -306,23 +306,28 @@ class DualProblem:
             Ls[g][q] = (V * np.sqrt(np.maximum(ev, 0.0) / self.ls)) @ V.T
         return x
 
-    def warm_factor(self, lams: Mapping[str, np.ndarray], scale: float) -> np.ndarray:
+    def warm_factor(self, lams: Mapping[str, np.ndarray], scale: float, floor: float | None = None) -> np.ndarray:
         """A warm start: the multipliers ``lams`` of earlier bounds by label, ``scale · J_0 · I`` for the others.
 
-        The eigenvalues of a given ``Λ_j`` are floored at ``scale · J_0`` (the cold start's): a zero factor has a
-        zero gradient in these coordinates, so an inactive bound must keep room to become active. Input rows
-        start cold.
+        The eigenvalues of a given ``Λ_j`` are floored at ``floor · J_0`` (default ``scale``, the cold start's): a
+        zero factor has a zero gradient in these coordinates, so an inactive bound must keep room to become
+        active. Input rows start cold.
         """
         x = self.initial(scale)
         Ls = self._factors(x)
-        floor = scale * self.ls
-        for j, b in enumerate(self.bounds):
-            lam = lams.get(b.label)
-            if lam is None or np.shape(lam) != (b.d, b.d):
+        low = (scale if floor is None else floor) * self.ls
+        for gi, g in enumerate(self.groups):  # one batched eigh per group
+            qs, mats = [], []
+            for q, j in enumerate(g.idx):
+                lam = lams.get(self.bounds[j].label)
+                if lam is not None and np.shape(lam) == (g.d, g.d):
+                    qs.append(q)
+                    mats.append(lam)
+            if not qs:
                 continue
-            ev, V = np.linalg.eigh(0.5 * (lam + np.swapaxes(lam, 0, 1)))
-            g, q = self.where[j]
-            Ls[g][q] = (V * np.sqrt(np.maximum(ev, floor) / self.ls)) @ V.T
+            lam = np.asarray(mats, dtype=float)
+            ev, V = np.linalg.eigh(0.5 * (lam + np.swapaxes(lam, 1, 2)))
+            Ls[gi][qs] = (V * np.sqrt(np.maximum(ev, low) / self.ls)[:, None, :]) @ np.swapaxes(V, 1, 2)
         return x
 
     def initial(self, scale: float) -> np.ndarray:

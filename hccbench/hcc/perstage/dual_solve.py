@@ -60,6 +60,11 @@ class DualOptions:
             parameterisation needs a nonzero start, and one far below the optimum grows only slowly:
             measured on the DIPC at N = 40, 580 evaluations from ``Λ = 10⁻² I`` in cost units).
         memory: L-BFGS memory.
+        warm_floor: Eigenvalue floor of warm-started multipliers, in units of ``J_0``
+            (:meth:`~hccbench.hcc.perstage.dual.DualProblem.warm_factor`): small, so a start at the previous optimum
+            stays there, nonzero, so an inactive bound can still become active. Measured on receding-horizon
+            re-solves (DIPC, Panda, steps 1-7): evaluations per stack 46-52 at ``init`` (1e-2), 20-27 (DIPC) and
+            14-16 (Panda) at 1e-8, same costs.
         accept_tol: Relative tolerance of the exact-propagation check of the recovered closed loop (as
             :attr:`hccbench.hcc.perstage.options.SDPOptions.accept_tol`; the dual's own ``feas_tol`` is far tighter).
     """
@@ -74,6 +79,7 @@ class DualOptions:
     init: float = 1e-2
     memory: int = 60
     accept_tol: float = 1e-4
+    warm_floor: float = 1e-8
 
 
 @dataclass
@@ -274,7 +280,7 @@ def solve_task(
     prob = DualProblem(sys, Q, R, bounds, inputs)
     build_time = time.perf_counter() - t0
     ts = time.perf_counter()
-    dsol = solve_dual(prob, dopts, None if warm is None else prob.warm_factor(warm, dopts.init))
+    dsol = solve_dual(prob, dopts, None if warm is None else prob.warm_factor(warm, dopts.init, dopts.warm_floor))
     solve_time = time.perf_counter() - ts
     active = [(b.level, b.stage) for b in dsol.active if b.label.startswith("chance")]
     info: dict[str, Any] = {

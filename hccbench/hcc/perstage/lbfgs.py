@@ -43,20 +43,37 @@ def _two_loop(g: np.ndarray, Sb: np.ndarray, Yb: np.ndarray, k: int, order: np.n
 
 
 def _two_loop_classic(g, Sb, Yb, k, order, SY):  # pragma: no cover - compiled
-    """The textbook two-loop recursion on the ring buffers (rows ``order``), ``ρ_i = 1/SY_ii``, ``γ`` as above."""
+    """The textbook two-loop recursion on the ring buffers (rows ``order``), ``ρ_i = 1/SY_ii``, ``γ`` as above.
+
+    Written as explicit loops: no temporary vector per pair (40k-long ones on the humanoid's posture level).
+    """
+    n = g.shape[0]
     q = g.copy()
     a = np.empty(k)
     for ii in range(k - 1, -1, -1):
         i = order[ii]
-        a[ii] = np.dot(Sb[i], q) / SY[ii, ii]
-        q -= a[ii] * Yb[i]
-    y = Yb[order[k - 1]]
-    r = (SY[k - 1, k - 1] / np.dot(y, y)) * q
+        s = 0.0
+        for j in range(n):
+            s += Sb[i, j] * q[j]
+        a[ii] = s / SY[ii, ii]
+        for j in range(n):
+            q[j] -= a[ii] * Yb[i, j]
+    last = order[k - 1]
+    yy = 0.0
+    for j in range(n):
+        yy += Yb[last, j] * Yb[last, j]
+    gamma = SY[k - 1, k - 1] / yy
+    for j in range(n):
+        q[j] *= gamma
     for ii in range(k):
         i = order[ii]
-        b = np.dot(Yb[i], r) / SY[ii, ii]
-        r += (a[ii] - b) * Sb[i]
-    return r
+        s = 0.0
+        for j in range(n):
+            s += Yb[i, j] * q[j]
+        c = a[ii] - s / SY[ii, ii]
+        for j in range(n):
+            q[j] += c * Sb[i, j]
+    return q
 
 
 try:  # compiled: the matrix form's scipy/numpy calls cost ~0.3 ms per step, a third of a DIPC evaluation

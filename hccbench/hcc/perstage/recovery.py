@@ -191,6 +191,13 @@ def stage_value(rows: np.ndarray, G: np.ndarray, S: np.ndarray, form: str) -> fl
     return float(np.trace(Sc)) if form == "trace" else float(np.linalg.eigvalsh(Sc)[-1])
 
 
+def stage_values(rows: np.ndarray, G: np.ndarray, S: np.ndarray, form: str) -> np.ndarray:
+    """:func:`stage_value` of several stages at once (``G`` (s, d, 2n), ``S`` (s, 2n, 2n)): one batched call."""
+    PG = rows @ G
+    Sc = PG @ S @ np.swapaxes(PG, 1, 2)
+    return np.einsum("sii->s", Sc) if form == "trace" else np.linalg.eigvalsh(Sc)[:, -1]
+
+
 def check_constraints(problem: Problem, ks: list[int], Sigma: np.ndarray, accept_tol: float) -> dict[str, Any]:
     """Terminal and chance constraint margins of levels ``ks`` for a covariance sequence ``Sigma`` of ``δx``.
 
@@ -215,7 +222,7 @@ def check_constraints(problem: Problem, ks: list[int], Sigma: np.ndarray, accept
         }
         ok = ratio <= 1.0 + accept_tol
         if ch.on and ch.stages:
-            vals = np.array([stage_value(ch.selector, lv.G[t], S[t], ch.form) for t in ch.stages]) / ch.bound
+            vals = stage_values(ch.selector, lv.G[list(ch.stages)], S[list(ch.stages)], ch.form) / ch.bound
             worst = int(np.argmax(vals))
             d["chance_ratio"] = float(vals[worst])
             d["chance_worst_stage"] = int(ch.stages[worst])
