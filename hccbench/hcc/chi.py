@@ -8,6 +8,7 @@
 
 from __future__ import annotations
 
+import functools
 import math
 
 from scipy import stats
@@ -25,8 +26,9 @@ def H_inv(eta: float, d: int) -> float:
     return float(stats.chi.ppf(eta, d))
 
 
+@functools.lru_cache(maxsize=256)
 def chi2_quantile(eta: float, d: int) -> float:
-    """``χ²_d(η)``."""
+    """``χ²_d(η)`` (cached: scipy's ppf costs ~0.3 ms and every level of every re-solve asks for the same few)."""
     return float(stats.chi2.ppf(eta, d))
 
 

@@ -243,7 +243,7 @@ class DualProblem:
         self.inputs = inputs if inputs is not None and inputs.rows else None
         self.A = np.ascontiguousarray(sys.A)
         self.B = [np.ascontiguousarray(b) for b in sys.B]
-        self.AB = [np.ascontiguousarray(np.hstack([self.A[t], self.B[t]])) for t in range(len(self.B))]
+        self._AB: list[np.ndarray] | None = None  # [A_τ, B_τ] of the numpy sweep, built on its first use
         self.D, self.Sigma0 = sys.D, sys.Sigma0
         self.backoff = 0.0
         self.nevals = 0
@@ -411,7 +411,9 @@ class DualProblem:
             out = sweep.lqr_sweep_packed(self.A, self.Bs, Qt, Rs, Ns, self.Sigma0, self.D3, self.widths)
             if out is not None:
                 return out
-        return lqr_sweep(self.A, self.B, Qt, R, self.Sigma0, self.D, self.AB, Nx)
+        if self._AB is None:
+            self._AB = [np.ascontiguousarray(np.hstack([self.A[t], self.B[t]])) for t in range(len(self.B))]
+        return lqr_sweep(self.A, self.B, Qt, R, self.Sigma0, self.D, self._AB, Nx)
 
     def _fun_compiled(self, x: np.ndarray) -> tuple[float, np.ndarray]:
         """:meth:`fun` with the bound groups' work compiled too (no input bounds, every group ``psd``).
