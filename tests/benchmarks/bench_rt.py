@@ -25,9 +25,9 @@ import time
 
 import numpy as np
 import pytest
-from bench_sdp import _profile, split, versions
+from bench_sdp import split, versions
 
-from hccbench import registry
+from hccbench import provenance, registry
 from hccbench.conic import make_solver
 from hccbench.hcc import build, sweep
 from hccbench.hcc.perstage.dual import shift_multipliers
@@ -38,8 +38,21 @@ RESOLVE = {"dipc_paper": 20, "panda_reach": 20}  # steps k = 1..K of the recedin
 RESOLVE_PASSES = 3
 
 
-def _costs(res) -> list[float] | None:
-    return [float(r.info["exact_cost"]) for r in res.tasks] if res.status == "ok" else None
+def _profile(fn) -> str:
+    """cProfile (CPU-time timer: the machine is shared) top entries by own time of one call."""
+    import cProfile
+    import io
+    import pstats
+
+    pr = cProfile.Profile(time.process_time)
+    pr.enable()
+    fn()
+    pr.disable()
+    out = io.StringIO()
+    pstats.Stats(pr, stream=out).sort_stats("tottime").print_stats(12)
+    lines = [ln for ln in out.getvalue().splitlines() if ln.strip()]
+    start = next((i for i, ln in enumerate(lines) if ln.lstrip().startswith("ncalls")), 0)
+    return provenance.portable_text("\n".join(lines[start : start + 13]))
 
 
 @pytest.mark.parametrize("case", list(COLD))
