@@ -407,6 +407,36 @@ class Robot:
             out.append(G)
         return out
 
+    def task_jacobians(self, q: np.ndarray, specs: list[TaskMapSpec]) -> list[np.ndarray]:
+        """``J(q)`` of several task maps from one ``computeJointJacobians`` pass (no velocities, no drifts).
+
+        The same Pinocchio calls on the same data as :meth:`task_quantities` gives its Jacobians (tested equal bit
+        for bit); the finite differences of the linearisation call it ``2n`` times per stage.
+        """
+        model, data = self.model, self.data
+        if any(s.kind in ("frame", "orientation") for s in specs):
+            pin.computeJointJacobians(model, data, q)
+            pin.updateFramePlacements(model, data)
+        out = []
+        for s in specs:
+            ax = list(s.axes)
+            if s.kind == "joint":
+                idx = list(s.joints)
+                J = np.zeros((len(idx), self.n))
+                J[np.arange(len(idx)), idx] = 1.0
+            elif s.kind == "frame":
+                J = pin.getFrameJacobian(model, data, self.frame_id(s.target), _LWA)[:3][ax].copy()
+            elif s.kind == "orientation":
+                fid = self.frame_id(s.target)
+                J_ang = pin.getFrameJacobian(model, data, fid, _LOCAL)[3:]
+                J = (pin.Jlog3(s.reference_rotation().T @ data.oMf[fid].rotation) @ J_ang)[ax].copy()
+            elif s.kind == "com":
+                J = pin.jacobianCenterOfMass(model, data, q)[ax].copy()
+            else:  # pragma: no cover - guarded by the task loader
+                raise UsageError(f"unknown task map kind '{s.kind}' (valid: {', '.join(MAP_KINDS)})")
+            out.append(J)
+        return out
+
     def frame_rotation(self, q: np.ndarray, name: str) -> np.ndarray:
         """World orientation ``R`` (3, 3) of a frame (name or alias) at configuration ``q``."""
         fid = self.frame_id(name)

@@ -210,3 +210,20 @@ def test_compiled_two_loop_equals_the_matrix_form():
     if lb._two_loop_jit is None:
         pytest.skip("numba not importable")
     assert rel(lb._two_loop_jit(g, Sb, Yb, k, order, SY), ref) <= 1e-10
+
+
+def test_batched_output_maps_are_the_finite_differences_bit_for_bit(dipc10):
+    """The problem's G (all task maps per kinematics pass) is exactly the per-task finite-difference G of main, and
+    the analytic option agrees with it to the finite differences' accuracy (~1e-9 relative)."""
+    sc, _ = dipc10
+    r, n = sc.robot, sc.robot.n
+    specs = [t.map for t in sc.stack.tasks]
+    fd = build.output_maps(r, sc.X_ref, specs)
+    an = build.output_maps(r, sc.X_ref, specs, derivative="analytic")
+    for (G, h, J), (Ga, ha, Ja), spec in zip(fd, an, specs, strict=True):
+        ref = np.stack([r.task_output_jacobian(x[:n], x[n:], spec) for x in sc.X_ref])
+        assert np.array_equal(G, ref)
+        assert np.array_equal(h, ha) and np.array_equal(J, Ja)
+        assert np.abs(Ga - ref).max() <= 1e-7 * max(1.0, np.abs(ref).max())
+    with pytest.raises(ValueError, match="valid: fd, analytic"):
+        build.output_maps(r, sc.X_ref, specs, derivative="exact")

@@ -124,6 +124,10 @@ def test_task_jacobians_fd(robot: Robot) -> None:
             # the single-spec helpers agree with the batched pass
             assert_close(robot.task_jacobian(q, spec), J, "task_jacobian", rtol=1e-14)
             assert_close(robot.task_value(q, spec), g, "task_value", rtol=1e-14)
+        # the Jacobian-only pass of the linearisation's finite differences: the same numbers, bit for bit
+        specs = task_specs(robot, q)
+        for spec, J in zip(specs, robot.task_jacobians(q, specs), strict=True):
+            assert np.array_equal(J, robot.task_quantities(q, v, [spec])[0][1]), spec.label()
 
 
 def test_task_drift_fd(robot: Robot) -> None:

@@ -46,30 +46,57 @@ def task_output_maps(robot: Robot, X: np.ndarray, spec: TaskMapSpec) -> tuple[np
 
 
 def output_maps(
-    robot: Robot, X: np.ndarray, specs: list[TaskMapSpec]
+    robot: Robot, X: np.ndarray, specs: list[TaskMapSpec], derivative: str = "fd"
 ) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
-    """Task output Jacobians of several task maps along a trajectory (S-3), one kinematics pass per stage.
+    """Task output Jacobians of several task maps along a trajectory (S-3), every task map per kinematics pass.
 
-    ``G_τ = ∂h/∂x (x^d_τ) = [[J, 0], [∂(J q̇)/∂q, J]]``, ``h(x) = [g(q); J(q) q̇]``, with the analytic derivative
-    of :meth:`hccbench.robot.Robot.task_output_jacobians` (issue 13: the finite differences of ``J q̇`` cost
-    ``2n + 1`` kinematics passes per stage and task and were most of the Panda's preparation).
+    ``G_τ = ∂h/∂x (x^d_τ) = [[J, 0], [∂(J q̇)/∂q, J]]``, ``h(x) = [g(q); J(q) q̇]``. ``derivative="fd"`` (default):
+    ``∂(J q̇)/∂q`` by the central differences of :meth:`hccbench.robot.Robot.task_output_jacobian` (step 1e-6),
+    bit for bit, with the ``2n`` perturbed kinematics passes of a stage shared by all task maps (they were one set
+    per task map: most of the Panda's preparation, issue 13). ``"analytic"``: Pinocchio's derivatives
+    (:meth:`~hccbench.robot.Robot.task_output_jacobians`, one pass per stage, agreeing with ``"fd"`` to ~5e-10,
+    tested) - not the default because the history SDP on Clarabel is sensitive to those last digits (measured:
+    tests/test_hcc_sdp.py's LQR case turns from optimal to inaccurate).
 
     Args:
         robot: Robot model.
         X: States (N+1, 2n).
         specs: Task maps.
+        derivative: ``"fd"`` or ``"analytic"``.
 
     Returns:
         Per spec: ``G`` (N+1, 2n_i, 2n), the reference task state ``h(x^d_τ)`` (N+1, 2n_i) and ``J`` (N+1, n_i, n).
     """
+    if derivative not in ("fd", "analytic"):
+        raise ValueError(f"unknown derivative '{derivative}' (valid: fd, analytic)")
     n = robot.n
+    eps = 1e-6  # as Robot.task_output_jacobian
     Gs: list[list[np.ndarray]] = [[] for _ in specs]
     hs: list[list[np.ndarray]] = [[] for _ in specs]
     Js: list[list[np.ndarray]] = [[] for _ in specs]
     for x in X:
         q, v = x[:n], x[n:]
         quant = robot.task_quantities(q, v, specs)
-        for k, (G, (g, J, _)) in enumerate(zip(robot.task_output_jacobians(q, v, specs, quant), quant, strict=True)):
+        if derivative == "analytic":
+            G_all = robot.task_output_jacobians(q, v, specs, quant)
+        else:
+            dJv = [np.zeros((s.dim, n)) for s in specs]
+            for j in range(n):
+                e = np.zeros(n)
+                e[j] = eps
+                plus = robot.task_jacobians(q + e, specs)
+                minus = robot.task_jacobians(q - e, specs)
+                for k in range(len(specs)):
+                    dJv[k][:, j] = (plus[k] @ v - minus[k] @ v) / (2 * eps)
+            G_all = []
+            for (_, J, _), d in zip(quant, dJv, strict=True):
+                ni = J.shape[0]
+                G = np.zeros((2 * ni, 2 * n))
+                G[:ni, :n] = J
+                G[ni:, :n] = d
+                G[ni:, n:] = J
+                G_all.append(G)
+        for k, (G, (g, J, _)) in enumerate(zip(G_all, quant, strict=True)):
             Gs[k].append(G)
             hs[k].append(np.concatenate([g, J @ v]))
             Js[k].append(J)
@@ -136,7 +163,7 @@ def terminal_noise_floors(scenario: Scenario) -> list[np.ndarray]:
     D = C @ C.T
     out = []
     for t in scenario.stack.tasks:
-        G = scenario.robot.task_output_jacobians(X[N, :n], X[N, n:], [t.map])[0][: t.dim]
+        G = scenario.robot.task_output_jacobian(X[N, :n], X[N, n:], t.map)[: t.dim]
         out.append(G @ D @ G.T)
     return out
 
