@@ -76,6 +76,14 @@ def with_ci(v: Any, ci: Any, unit: str = "", sig: int = SIG) -> str:
     return s if not unit else f"{s} {unit}"
 
 
+def interval(ci: Any, sig: int = SIG) -> str:
+    """An interval alone, ``[lo, hi]`` (:data:`MISSING` when it is missing or not finite)."""
+    lo, hi = (None, None) if ci is None or len(ci) != 2 else (_finite(ci[0]), _finite(ci[1]))
+    if lo is None or hi is None:
+        return MISSING
+    return f"[{number(lo, sig)}, {number(hi, sig)}]"
+
+
 def squared(unit: str) -> str:
     """The unit of a variance: ``m`` -> ``m²``, ``rad`` -> ``rad²``, mixed ``m, rad`` -> ``m², rad²``."""
     if not unit:
@@ -86,3 +94,15 @@ def squared(unit: str) -> str:
 def fraction(k: int, n: int) -> str:
     """``k/n``, e.g. diverged runs ``0/16``."""
     return f"{int(k)}/{int(n)}"
+
+
+def given(v: Any) -> str:
+    """A quoted value as it was typed (e.g. a paper's published number, ``6557.8``), not rounded to :data:`SIG`.
+
+    For numbers that are data of the report rather than measurements: integers exactly, floats in their shortest
+    round-trip form (``repr``), ``–`` for None/NaN.
+    """
+    if isinstance(v, bool | np.bool_) or v is None or isinstance(v, int | np.integer):
+        return number(v)
+    f = _finite(v)
+    return MISSING if f is None else repr(float(f))

@@ -38,6 +38,7 @@ Adding a stack to a suite is one line in :data:`DEFAULT_STACKS` (or the suite's 
 
 from __future__ import annotations
 
+import dataclasses
 import os
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -47,7 +48,7 @@ from typing import Any
 from hccbench import registry
 from hccbench.errors import UnknownPluginError, UsageError
 from hccbench.labels import NOISE_FREE_LABEL, REFERENCE_CONTROLLER, cell_label
-from hccbench.mismatch import mismatched_stack
+from hccbench.mismatch import Mismatch
 from hccbench.overrides import check_used, declared_settings, parse_set
 from hccbench.taskfile import TaskStack, resolve_task
 
@@ -92,11 +93,14 @@ class ControllerSpec:
         name: Registered controller name.
         settings: Constructor settings (``Controller(**settings)``).
         solvers: SDP back-end specs (controllers with ``uses_sdp``; empty: :data:`DEFAULT_SOLVER`).
+        label: The cell label ("": :func:`hccbench.labels.cell_label` of name, back-end and settings); a study
+            names its variants with it (the label also seeds the cell's bootstrap streams).
     """
 
     name: str
     settings: dict[str, Any] = field(default_factory=dict)
     solvers: tuple[str, ...] = ()
+    label: str = ""
 
 
 @dataclass(frozen=True)
@@ -114,6 +118,10 @@ class SuiteEntry:
         optional: Skip (with a note) when the task is not registered, instead of failing.
         transform: Derives the compared stack from the loaded one before the overrides (e.g. fewer levels,
             :func:`hccbench.scaling.derive_stack`); None: the stack as loaded.
+        pool_seeds: One comparison for all seeds, on the concatenation of the seeds' noise banks (every
+            statistic is then computed on the pooled runs, e.g. the promise study), instead of one per seed.
+        linear_model: Also run every policy on its linear model (S-2) with the same noise and store the
+            linear-model metrics (``<task>.lin_promise``, :func:`hccbench.linear_model.linear_metrics`).
     """
 
     task: str
@@ -124,6 +132,8 @@ class SuiteEntry:
     hcc: dict[str, Any] = field(default_factory=dict)
     optional: bool = False
     transform: Callable[[TaskStack], TaskStack] | None = None
+    pool_seeds: bool = False
+    linear_model: bool = False
 
 
 @dataclass(frozen=True)
@@ -175,6 +185,9 @@ class ComparisonPlan:
         cells: Its cells, the noise-free reference first.
         file_horizon: The horizon in the task's file (``stack.horizon`` differs only under an override).
         task: How the task was named: a registered task name, or the path of a file no registered task has.
+        pool: Seeds whose banks are concatenated into this comparison's bank (``seed`` is the first; empty: the
+            one bank of ``seed``); ``samples`` runs per seed.
+        linear_model: Also evaluate every policy on its linear model (:attr:`SuiteEntry.linear_model`).
     """
 
     stack: TaskStack
@@ -183,6 +196,8 @@ class ComparisonPlan:
     cells: tuple[CellPlan, ...]
     file_horizon: int = 0
     task: str = ""
+    pool: tuple[int, ...] = ()
+    linear_model: bool = False
 
 
 @dataclass
@@ -230,25 +245,33 @@ def _c(name: str, solvers: Sequence[str] = (), **settings: Any) -> ControllerSpe
 
 
 # -- the built-in suites (entry points of group hccbench.suites) -----------------------------------------------
-# default: a cross-section that finishes in minutes on 2 cores, every stack at the horizon of its file. The HCC
-# formulation of every suite but `paper` is `hcc-fast` (docs/method.md 8.1 "the fastest at equal cost", named
-# explicitly): the docs/method.md 11 problem solved by the Riccati dual method, the same optimum as the `hcc-sf` SDP
-# and 5-300x faster (reports/benchmarks/README.md: DIPC N = 30 about 0.4 s vs 0.5-1 s, Panda N = 30 about 0.2 s vs
-# 45-100 s, where the SDP's last level also failed). The DIPC keeps the paper's history-feedback `hcc` because the
-# cs-weighted ablation is measured against it (at N = 30 one solve of about 10 s, shared by the seeds).
+# default: a cross-section that finishes in minutes on 2 cores, every stack at the horizon of its file.
+# The one recommended HCC (issue 12 item 6, docs/method.md 8.1 and 12): every suite but `paper` (and the studies
+# that compare formulations) runs DEFAULT_HCC. It is `hcc-iter` without re-linearisation: the docs/method.md 11
+# problem solved by the Riccati dual (`hcc-fast`) and re-solved with its terminal bounds tightened by the
+# Monte-Carlo model error on its own iteration bank (docs/promise.md), because plain `hcc-fast` keeps its
+# covariance promise on the linear model but not on the nonlinear arms: on the UR5 (1000 runs, seed 0, one paired
+# comparison) its level-2 promise ratio is 1.105 [1.03, 1.21] and its level-1 variance 0.51x OSC's on two axes,
+# against 1.04 [0.97, 1.14] and at most 0.47x for this variant; the targets table of every arm stack is
+# reports/arms/README.md (python -m hccbench.arms). Re-linearisation (hcc-iter's default) is off: on every
+# arm stack the first re-linearised iterate was infeasible (a lower level's terminal mean targets not reachable
+# on the re-linearised model), so hcc-iter returned its base hcc-fast solve unchanged (all five arm stacks).
+# The DIPC keeps the paper's history-feedback `hcc` beside it because the cs-weighted ablation is measured
+# against it (at N = 30 one solve of about 10 s, shared by the seeds).
+DEFAULT_HCC_NAME = "hcc-iter"
+DEFAULT_HCC_SETTINGS: dict[str, Any] = {"relinearize": False}
 DEFAULT_BASELINES = (_c("osc"), _c("hqp"))
+DEFAULT_HCC = _c(DEFAULT_HCC_NAME, **DEFAULT_HCC_SETTINGS)
 DEFAULT_STACKS: tuple[SuiteEntry, ...] = (
     SuiteEntry(
         "dipc_paper",
         # cs-weighted: the ablation (one SDP, summed costs, no hierarchy) shows what the hierarchy is worth
-        (*DEFAULT_BASELINES, _c("hcc"), _c("hcc-fast", **SF_STATE), _c("cs-weighted")),
+        (*DEFAULT_BASELINES, _c("hcc"), DEFAULT_HCC, _c("cs-weighted")),
         samples=1000,
         seeds=(0, 1, 2),
     ),
-    SuiteEntry(
-        "panda_reach", (*DEFAULT_BASELINES, _c("hcc-fast", **SF_STATE)), samples=200, seeds=(0, 1), optional=True
-    ),
-    SuiteEntry("ur5_reach", (*DEFAULT_BASELINES, _c("hcc-fast", **SF_STATE)), samples=200, seeds=(0, 1), optional=True),
+    SuiteEntry("panda_reach", (*DEFAULT_BASELINES, DEFAULT_HCC), samples=200, seeds=(0, 1), optional=True),
+    SuiteEntry("ur5_reach", (*DEFAULT_BASELINES, DEFAULT_HCC), samples=200, seeds=(0, 1), optional=True),
 )
 
 
@@ -256,40 +279,62 @@ def default_suite() -> Suite:
     """The ``default`` suite (``hccbench run``): a cross-section, every stack at its own horizon."""
     return Suite(
         "default",
-        "cross-section at each stack's own horizon: DIPC (osc, hqp, hcc, hcc-fast, cs-weighted), Panda and UR5 "
-        "(osc, hqp, hcc-fast); clarabel",
+        f"cross-section at each stack's own horizon: DIPC (osc, hqp, hcc, {DEFAULT_HCC_NAME}, cs-weighted), Panda "
+        f"and UR5 (osc, hqp, {DEFAULT_HCC_NAME}); clarabel",
         DEFAULT_STACKS,
-        (*DEFAULT_BASELINES, _c("hcc-fast", **SF_STATE)),
+        (*DEFAULT_BASELINES, DEFAULT_HCC),
     )
 
 
 def paper_suite() -> Suite:
-    """The ``paper`` suite: the paper's DIPC scenario (Table I) at the file's N = 30."""
+    """The ``paper`` suite: the paper's DIPC scenario (Table I) at the file's N = 30, and its calibrated reference.
+
+    ``dipc_paper``: osc w/o, osc, hcc (the paper's formulation) and hcc-sf beside it; ``dipc_paper_calibrated``
+    (OSC gains calibrated to the paper's OSC w/o terminal means, :mod:`hccbench.calibration`): osc w/o, osc and
+    hcc solved on that calibrated reference. 1000 runs, seed 0; rendered by ``hccbench report DIR --template
+    paper`` (:mod:`hccbench.paper`).
+    """
     return Suite(
         "paper",
-        "the paper's DIPC scenario (Table I): osc w/o, osc, hcc (and hcc-sf beside it); 1000 runs",
-        (SuiteEntry("dipc_paper", (_c("osc"), _c("hcc"), _c("hcc-sf", **SF_STATE)), samples=1000, seeds=(0,)),),
+        "the paper's DIPC scenario (Table I): osc w/o, osc, hcc (and hcc-sf beside it), and osc, hcc on the "
+        "calibrated OSC reference; 1000 runs",
+        (
+            SuiteEntry("dipc_paper", (_c("osc"), _c("hcc"), _c("hcc-sf", **SF_STATE)), samples=1000, seeds=(0,)),
+            SuiteEntry("dipc_paper_calibrated", (_c("osc"), _c("hcc")), samples=1000, seeds=(0,)),
+        ),
         (_c("osc"), _c("hcc")),
     )
 
 
 def all_robots_suite() -> Suite:
-    """Every registered stack of every built-in robot, with osc, hqp and hcc-fast at the stack's own horizon.
+    """Every registered stack of every built-in robot, with osc, hqp and the default HCC at the stack's own horizon.
 
     Stacks with torque limits (issue 7) also run the history formulation ``hcc``, which imposes them as input
-    chance constraints (hcc-fast falls back to the hcc-sf SDP there).
+    chance constraints (hcc-fast, the default HCC's base, falls back to the hcc-sf SDP there).
     """
-    ctrls = (_c("osc"), _c("hqp"), _c("hcc-fast", **SF_STATE))
+    ctrls = (_c("osc"), _c("hqp"), DEFAULT_HCC)
     entries = []
     for t in registry.names("tasks"):
         limited = resolve_task(t).torque_limit is not None
         entries.append(SuiteEntry(t, (*ctrls, _c("hcc")) if limited else ctrls, samples=200, seeds=(0,)))
     return Suite(
         "all-robots",
-        "every built-in robot with its registered stacks: osc, hqp, hcc-fast (and hcc where torque limits are set)",
+        f"every built-in robot with its registered stacks: osc, hqp, {DEFAULT_HCC_NAME} (and hcc where torque limits "
+        "are set)",
         tuple(entries),
         ctrls,
     )
+
+
+def mismatched_stack(stack: TaskStack, fraction: float, seed: int = 0) -> TaskStack:
+    """``stack`` simulated with every link mass and inertia off by ``fraction`` (the ``robustness`` suite).
+
+    The stack keeps its other settings (its own friction and delay, if it states a mismatch) and is renamed
+    ``<name>-mm<percent>`` (e.g. ``panda_reach-mm10``) so that every level is its own row in a report.
+    """
+    base = stack.mismatch or Mismatch()
+    mm = dataclasses.replace(base, mass=float(fraction), inertia=float(fraction), seed=int(seed))
+    return stack.with_overrides(mismatch=mm, name=f"{stack.name}-mm{100 * fraction:g}")
 
 
 def robustness_suite() -> Suite:
@@ -298,7 +343,7 @@ def robustness_suite() -> Suite:
     The controllers keep the nominal model; only the simulated plant changes (:mod:`hccbench.mismatch`), the same
     for every controller of a comparison, with the same noise. Stacks at their own horizon, 200 runs, seed 0.
     """
-    ctrls = (*DEFAULT_BASELINES, _c("hcc-fast", **SF_STATE))
+    ctrls = (*DEFAULT_BASELINES, DEFAULT_HCC)
     stacks = ("dipc_paper", "panda_reach", "ur5_reach", "z1_reach", "so101_reach", "talos_upper_reach")
     levels = (0.0, 0.05, 0.10, 0.20)  # fraction of every link's mass and rotational inertia
     entries = tuple(
@@ -308,7 +353,8 @@ def robustness_suite() -> Suite:
     )
     return Suite(
         "robustness",
-        "model mismatch: one stack per robot, link masses and inertias off by 0/5/10/20 %: osc, hqp, hcc-fast",
+        "model mismatch: one stack per robot, link masses and inertias off by 0/5/10/20 %: osc, hqp, "
+        + DEFAULT_HCC_NAME,
         entries,
         ctrls,
     )
@@ -514,14 +560,25 @@ def expand(suite: Suite, f: Filters | None = None, notes: list[str] | None = Non
             cls = registry.load("controllers", c.name)
             sdp = bool(getattr(cls, "uses_sdp", False))
             settings = _settings_for(c, sdp, f, notes)
-            for s in _solvers_for(c, registry.backend_use(cls), f):
-                lab = cell_label(c.name, s, settings)
+            backends = _solvers_for(c, registry.backend_use(cls), f)
+            for s in backends:
+                own = c.label if len(backends) == 1 else f"{c.label}[{s}]"
+                lab = own if c.label else cell_label(c.name, s, settings)
                 if any(x.label == lab for x in cells):
                     continue
                 cells.append(CellPlan(c.name, s, settings, lab, uses_sdp=sdp))
         samples = int(f.samples or e.samples)
-        for seed in f.seeds if f.seeds is not None else e.seeds:
-            plans.append(ComparisonPlan(stack, int(seed), samples, tuple(cells), file_horizon, e.task))
+        seeds = [int(s) for s in (f.seeds if f.seeds is not None else e.seeds)]
+        if e.pool_seeds:
+            pool = tuple(seeds)
+            plans.append(
+                ComparisonPlan(stack, pool[0], samples, tuple(cells), file_horizon, e.task, pool, e.linear_model)
+            )
+        else:
+            for seed in seeds:
+                plans.append(
+                    ComparisonPlan(stack, seed, samples, tuple(cells), file_horizon, e.task, (), e.linear_model)
+                )
     if not plans:
         raise UsageError(
             f"no cells to run: no task of suite '{suite.name}' is for robot(s) {', '.join(f.robots or [])} "
@@ -560,8 +617,9 @@ def describe(plans: Sequence[ComparisonPlan]) -> dict[str, Any]:
                 "samples": [],
             },
         )
-        if p.seed not in d["seeds"]:
-            d["seeds"].append(p.seed)
+        for seed in p.pool or (p.seed,):
+            if seed not in d["seeds"]:
+                d["seeds"].append(seed)
         if p.samples not in d["samples"]:
             d["samples"].append(p.samples)
         d["cells"] = [c.label for c in p.cells]

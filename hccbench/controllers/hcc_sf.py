@@ -7,7 +7,9 @@ in priority order and returns the state-feedback policy
 
 (vectorised over the Monte-Carlo batch), the linear-model predictions of every task state and its report
 (:class:`hccbench.hcc.report.SolveReport`: per level sizes, times, statuses, objective and exact cost,
-relaxation gap, recursion slack, the constraint margins of the exact propagation).
+relaxation gap, recursion slack, the constraint margins of the exact propagation against the real and the imposed
+bounds, and the certified optimality gap ``gap`` against the Riccati dual's lower bound ``dual_bound``; a level
+above ``max_gap`` is ``suboptimal``, docs/method.md §11).
 
 Hierarchy definitions (``[hcc] hierarchy``, overridable by the setting ``hierarchy``):
 
@@ -67,13 +69,14 @@ class HCCSFSettings:
     max_backoff: int = option(2, "re-solves when the exact check fails", kind="int",
                               check=lambda v: v >= 0, what="an integer >= 0")  # fmt: skip
     scaling: str = option("lqr", "scaling of the SDP covariance variables", kind="str", choices=("lqr", "none"))
+    max_gap: float = option(1e-3, "largest certified relative optimality gap of an accepted level (Riccati dual "
+                            "lower bound; above it: suboptimal)", kind="float", check=positive,
+                            what="a positive number")  # fmt: skip
     chance_margin: float | None = chance_margin_option()
     objective_scale: float | None = option(None, "objective divisor (None: automatic)", kind="float",
                                            check=positive, what="a positive number")  # fmt: skip
-    # accepted but not declared to the harness, so that --sdp-time-limit keeps being reported as ignored for
-    # hcc-sf (tests/test_harness.py asserts that note); declaring it is a one-word change once that test changes
     time_limit: float | None = option(None, "seconds for the whole stack", kind="float", check=positive,
-                                      what="a positive number of seconds", declared=False)  # fmt: skip
+                                      what="a positive number of seconds")  # fmt: skip
 
     def sdp_options(self) -> SDPOptions:
         """The method settings of :mod:`hccbench.hcc.perstage.sdp`."""
@@ -111,6 +114,6 @@ class HCCStateFeedback(PerStageController):
             return self.failure("numerical_error", f"hcc-sf: {type(exc).__name__}: {exc}".splitlines()[0], hierarchy)
         options = {"chance": cfg.chance, "preserve": cfg.preserve, "margin": cfg.margin,
                    "chance_margin": cfg.chance_margin, "generation": opts.generation,
-                   "recover_rtol": opts.recover_rtol}  # fmt: skip
+                   "recover_rtol": opts.recover_rtol, "max_gap": opts.max_gap}  # fmt: skip
         report = stack_report(res, self.formulation, solver.spec, options)
         return self.policy(scenario, problem, res, report)
