@@ -439,14 +439,27 @@ def rt_section(data: dict[str, Any]) -> list[str]:
         judge(f"{case}: cvxpy+Clarabel (hcc-sf, same problem) / hcc-fast cold >= {RT_RATIO:g}", ratio, RT_RATIO,
               f"x{ratio:.1f} ({_secs(v['stats']['median'])} / {_secs(c['stats']['median'])})", "ratio", None,
               higher=True)  # fmt: skip
-    rows.append(
-        (
-            "Monte-Carlo throughput with receding-horizon execution (hcc-mpc)",
-            "**not measured: hcc-mpc not on this branch**",
-            "-",
-            "",
+    mc = _rt(data, "mpc_mc")
+    if not mc:
+        rows.append(
+            (
+                "Monte-Carlo throughput with receding-horizon execution (hcc-mpc)",
+                "**not measured: hcc-mpc not on this branch**",
+                "-",
+                "",
+            )
         )
-    )
+    for case, b in mc.items():  # no number in the issue: reported, not judged
+        ei = b["extra_info"]
+        sps = ei["steps"] / b["stats"]["median"]
+        rows.append(
+            (
+                f"{case}: Monte-Carlo throughput with receding-horizon execution (hcc-mpc)",
+                f"{sps:,.0f} steps/s ({ei['samples']} runs, {ei['resolves']} re-solves, {ei['status']})",
+                "-",
+                "no target number",
+            )
+        )
     out = [
         "## Real-time core (issue 13)",
         "",

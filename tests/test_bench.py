@@ -126,3 +126,7 @@ def test_rt_targets_say_met_missed_and_by_how_much():
     assert "not measured: hcc-mpc not on this branch" in text
     assert "### Missed: dipc_paper: cold solve" in text and "PROFILE-TEXT" in text
     assert "talos_upper_reach: cold solve (hcc-fast prepare) <= 500 ms | not measured in this run" in text
+    data["benchmarks"].append(rt_row("mpc_mc", "dipc_paper", 2.0, steps=3000, samples=100, resolves=4))
+    text = "\n".join(bench.rt_section(data))
+    assert "dipc_paper: Monte-Carlo throughput with receding-horizon execution (hcc-mpc) | 1,500 steps/s" in text
+    assert "not measured: hcc-mpc" not in text

@@ -180,3 +180,34 @@ def test_rt_jit_compile(benchmark):
         numba=out["compile"]["numba"],
         versions=versions(),
     )
+
+
+MPC_SAMPLES = 50
+
+
+@pytest.mark.parametrize("case", ["dipc_paper", "panda_reach"])
+def test_rt_mpc_throughput(benchmark, get_scenario, case):
+    """Monte-Carlo throughput with receding-horizon execution: ``hcc-mpc`` (defaults: its re-solve schedule, warm
+    starts) rolled out over a batch of runs on the simulation plant, re-solves included; steps/s = runs x N / CPU s.
+    """
+    from hccbench.controllers.hcc_mpc import HCCMPC, RecedingPolicy
+    from hccbench.sim import rollout
+
+    sc = get_scenario(case)
+    pol = HCCMPC().prepare(sc)
+    policy = pol.policy
+    assert isinstance(policy, RecedingPolicy), pol.message
+    bank = sc.bank(0, MPC_SAMPLES)
+    X0 = sc.initial_states(bank)
+    benchmark.group = "rt receding-horizon Monte-Carlo"
+    benchmark.pedantic(rollout, args=(sc.sim_plant, policy, X0, bank, sc.N), rounds=2, iterations=1)
+    resolves = policy.log.get("resolves", [])
+    benchmark.extra_info.update(
+        case=case,
+        rt="mpc_mc",
+        samples=MPC_SAMPLES,
+        steps=MPC_SAMPLES * sc.N,
+        resolves=len(resolves),
+        status="ok" if all(r.get("status") == "ok" for r in resolves) else "resolve failed",
+        versions=versions(),
+    )

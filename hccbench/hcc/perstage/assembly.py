@@ -326,15 +326,20 @@ def outputs(problem: Problem, sys: TaskSystem, k: int) -> np.ndarray:
     return sys.lift(problem.levels[k].G)
 
 
-def cost_mats(problem: Problem, sys: TaskSystem, i: int) -> tuple[np.ndarray, list[np.ndarray]]:
+def cost_mats(problem: Problem, sys: TaskSystem, i: int, matmul: bool = False) -> tuple[np.ndarray, list[np.ndarray]]:
     """``Q_τ`` on ``ξ`` (τ = 0..N) and ``R_τ = Zᵀ R_u Z`` (τ = 0..N−1) of level ``i``'s cost terms.
 
     ``Q_τ = (G_τ E)ᵀ R_x (G_τ E)`` plus ``(C_τ E)ᵀ W (C_τ E)`` for every extra state term; ``R_τ`` adds the input terms
     (:class:`hccbench.hcc.model.CostTerm`).
+
+    ``matmul=True`` forms ``GᵀR_xG`` by matrix products (the Riccati dual's choice: the unoptimised 3-operand
+    einsum costs 5-8 ms per level); the default keeps the einsum's round-off, which the SDP path depends on
+    (measured: with the matmul round-off, hcc-sf on Clarabel lands on a 0.4 % costlier point of the UR5 torque
+    stack, tests/test_riccati_dual.py).
     """
     lv = problem.levels[i]
     G = outputs(problem, sys, i)
-    Q = np.swapaxes(G, 1, 2) @ (lv.Rx @ G)  # a 3-operand einsum here cost 5-8 ms per level (unoptimised loops)
+    Q = np.swapaxes(G, 1, 2) @ (lv.Rx @ G) if matmul else np.einsum("tda,de,teb->tab", G, lv.Rx, G)
     for c in lv.extra_costs:
         if c.on == "state":
             Q = Q + np.stack([sys.E.T @ c.weight(t) @ sys.E for t in range(Q.shape[0])])

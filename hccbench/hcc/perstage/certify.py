@@ -43,7 +43,7 @@ def level_dual(problem: Problem, i: int, sys: TaskSystem, means: FixedMeans) -> 
     lim, inputs = problem.torque, None
     if lim is not None and means.torque is not None:
         inputs = torque_bounds(problem, i, sys, lim, means.torque, means.kappa)
-    Q, R = cost_mats(problem, sys, i)
+    Q, R = cost_mats(problem, sys, i, matmul=True)  # the dual is insensitive to its round-off (fast path)
     bounds = task_bounds(problem, i, sys)
     if problem.rows and means.state is not None:
         bounds += row_bounds(problem.rows, i, sys, means.state, means.kappa)
