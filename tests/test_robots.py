@@ -124,6 +124,10 @@ def test_task_jacobians_fd(robot: Robot) -> None:
             # the single-spec helpers agree with the batched pass
             assert_close(robot.task_jacobian(q, spec), J, "task_jacobian", rtol=1e-14)
             assert_close(robot.task_value(q, spec), g, "task_value", rtol=1e-14)
+        # the Jacobian-only pass of the linearisation's finite differences: the same numbers, bit for bit
+        specs = task_specs(robot, q)
+        for spec, J in zip(specs, robot.task_jacobians(q, specs), strict=True):
+            assert np.array_equal(J, robot.task_quantities(q, v, [spec])[0][1]), spec.label()
 
 
 def test_task_drift_fd(robot: Robot) -> None:
@@ -147,6 +151,19 @@ def test_output_jacobian_fd(robot: Robot) -> None:
             assert G.shape == (2 * spec.dim, 2 * robot.n)
             G_fd = central_jacobian(lambda xx, s=spec: h_of_x(robot, xx, s), x, FD_STEP_X)
             assert_close(G, G_fd, f"{robot.name} {spec.label()} G")
+
+
+def test_output_jacobians_analytic_equal_fd(robot: Robot) -> None:
+    """The analytic G of every task-map kind (one kinematics-derivatives pass, used by the HCC linearisation)
+    against central differences of h(x) and against the finite-difference ``task_output_jacobian``."""
+    for q, v in random_states(robot, seed=6):
+        x = np.concatenate([q, v])
+        specs = task_specs(robot, q)
+        for spec, G in zip(specs, robot.task_output_jacobians(q, v, specs), strict=True):
+            assert G.shape == (2 * spec.dim, 2 * robot.n)
+            G_fd = central_jacobian(lambda xx, s=spec: h_of_x(robot, xx, s), x, FD_STEP_X)
+            assert_close(G, G_fd, f"{robot.name} {spec.label()} analytic G")
+            assert_close(G, robot.task_output_jacobian(q, v, spec), f"{robot.name} {spec.label()} G vs FD block")
 
 
 def test_output_jacobian_analytic_frames(robot: Robot) -> None:

@@ -54,6 +54,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from hccbench.hcc import sweep
 from hccbench.hcc.bounds import level_bounds
 from hccbench.hcc.model import Problem
 from hccbench.hcc.perstage.system import TaskSystem
@@ -212,6 +213,7 @@ class _Group:
     H: np.ndarray
     HtH: np.ndarray | None
     sl: slice
+    unique: bool = False  # no two bounds of the group at one stage: Q[stages] += X instead of np.add.at
 
 
 class DualProblem:
@@ -241,7 +243,7 @@ class DualProblem:
         self.inputs = inputs if inputs is not None and inputs.rows else None
         self.A = np.ascontiguousarray(sys.A)
         self.B = [np.ascontiguousarray(b) for b in sys.B]
-        self.AB = [np.ascontiguousarray(np.hstack([self.A[t], self.B[t]])) for t in range(len(self.B))]
+        self._AB: list[np.ndarray] | None = None  # [A_τ, B_τ] of the numpy sweep, built on its first use
         self.D, self.Sigma0 = sys.D, sys.Sigma0
         self.backoff = 0.0
         self.nevals = 0
@@ -255,21 +257,32 @@ class DualProblem:
             H = np.stack([bounds[j].H for j in js])
             HtH = np.einsum("gka,gkb->gab", H, H) if kind == "trace" else None
             n = len(js) * d * d
-            g = _Group(kind, d, np.asarray(js), np.asarray([bounds[j].stage for j in js]), H, HtH, slice(off, off + n))
+            stages = np.asarray([bounds[j].stage for j in js])
+            g = _Group(kind, d, np.asarray(js), stages, H, HtH, slice(off, off + n), len(set(stages)) == len(js))
             for q, j in enumerate(js):
                 self.where[j] = (len(self.groups), q)
             self.groups.append(g)
             off += n
         self.n_state = off
+        for g in self.groups:  # int64 stages and contiguous maps for the compiled kernels
+            g.stages = np.ascontiguousarray(g.stages, dtype=np.int64)
+            g.H = np.ascontiguousarray(g.H, dtype=float)
+        self.all_psd = self.inputs is None and all(g.kind == "psd" for g in self.groups)
         if self.inputs is not None:  # one scalar factor per input row, after the state bounds
             self.in_off = np.concatenate([[0], np.cumsum([h.shape[0] for h in self.inputs.h])]).astype(int) + off
             off += self.inputs.rows
         self.nx = off
-        J0, _, _ = lqr_sweep(self.A, self.B, self.Q, R, self.Sigma0, self.D)
+        self.D3 = np.ascontiguousarray(self.D)
+        self.compiled = sweep.available()
+        if self.compiled:  # packed stage data of the compiled sweep (hccbench.hcc.sweep), B fixed for the level
+            self.Bs, self.Rs, _, self.widths = sweep.pack(self.B, R, None, self.A.shape[1])
+            self.Ns0 = np.zeros_like(self.Bs)
+        J0, _, _ = self._sweep(self.Q, R, None)
         self.J0 = float(J0) if J0 > 0 else 1.0
         self.ls = self.J0  # Λ = J_0 · L Lᵀ: the factors are O(1) whatever the cost's units
         self.last: tuple[np.ndarray, float, list[np.ndarray], np.ndarray] | None = None
         self.last_tr = self.last_J = 0.0
+        self.last_vals: list[np.ndarray] = []
 
     # -- coordinates
     def _factors(self, x: np.ndarray, inputs: bool = False) -> list[np.ndarray]:
@@ -293,23 +306,28 @@ class DualProblem:
             Ls[g][q] = (V * np.sqrt(np.maximum(ev, 0.0) / self.ls)) @ V.T
         return x
 
-    def warm_factor(self, lams: Mapping[str, np.ndarray], scale: float) -> np.ndarray:
+    def warm_factor(self, lams: Mapping[str, np.ndarray], scale: float, floor: float | None = None) -> np.ndarray:
         """A warm start: the multipliers ``lams`` of earlier bounds by label, ``scale · J_0 · I`` for the others.
 
-        The eigenvalues of a given ``Λ_j`` are floored at ``scale · J_0`` (the cold start's): a zero factor has a
-        zero gradient in these coordinates, so an inactive bound must keep room to become active. Input rows
-        start cold.
+        The eigenvalues of a given ``Λ_j`` are floored at ``floor · J_0`` (default ``scale``, the cold start's): a
+        zero factor has a zero gradient in these coordinates, so an inactive bound must keep room to become
+        active. Input rows start cold.
         """
         x = self.initial(scale)
         Ls = self._factors(x)
-        floor = scale * self.ls
-        for j, b in enumerate(self.bounds):
-            lam = lams.get(b.label)
-            if lam is None or np.shape(lam) != (b.d, b.d):
+        low = (scale if floor is None else floor) * self.ls
+        for gi, g in enumerate(self.groups):  # one batched eigh per group
+            qs, mats = [], []
+            for q, j in enumerate(g.idx):
+                lam = lams.get(self.bounds[j].label)
+                if lam is not None and np.shape(lam) == (g.d, g.d):
+                    qs.append(q)
+                    mats.append(lam)
+            if not qs:
                 continue
-            ev, V = np.linalg.eigh(0.5 * (lam + np.swapaxes(lam, 0, 1)))
-            g, q = self.where[j]
-            Ls[g][q] = (V * np.sqrt(np.maximum(ev, floor) / self.ls)) @ V.T
+            lam = np.asarray(mats, dtype=float)
+            ev, V = np.linalg.eigh(0.5 * (lam + np.swapaxes(lam, 1, 2)))
+            Ls[gi][qs] = (V * np.sqrt(np.maximum(ev, low) / self.ls)[:, None, :]) @ np.swapaxes(V, 1, 2)
         return x
 
     def initial(self, scale: float) -> np.ndarray:
@@ -358,9 +376,13 @@ class DualProblem:
             tr += float(np.einsum("gii->", lam))
             if g.kind == "trace":
                 assert g.HtH is not None
-                np.add.at(Qt, g.stages, lam[:, 0, 0][:, None, None] * g.HtH)
+                add = lam[:, 0, 0][:, None, None] * g.HtH
             else:
-                np.add.at(Qt, g.stages, np.swapaxes(g.H, 1, 2) @ lam @ g.H)
+                add = np.swapaxes(g.H, 1, 2) @ lam @ g.H
+            if g.unique:
+                Qt[g.stages] += add
+            else:
+                np.add.at(Qt, g.stages, add)
         R, Nx = self.R, None
         if self.inputs is not None:
             R, Nx = list(self.R), [None] * len(self.R)
@@ -373,12 +395,57 @@ class DualProblem:
                 Qt[t] += h.T @ (nu * h)
                 R[t] = R[t] + a.T @ (nu * a)
                 Nx[t] = h.T @ (nu * a)
-        V, K, S = lqr_sweep(self.A, self.B, Qt, R, self.Sigma0, self.D, self.AB, Nx)
+        V, K, S = self._sweep(Qt, R, Nx)
         self.nevals += 1
         return V, tr, K, S, self._values(S, K)
 
+    def _sweep(
+        self, Qt: np.ndarray, R: list[np.ndarray], Nx: list[np.ndarray | None] | None
+    ) -> tuple[float, list[np.ndarray], np.ndarray]:
+        """``(V, K, Σ)`` of :func:`hccbench.hcc.riccati.lqr_sweep`, by the compiled sweep when available."""
+        if self.compiled:
+            if Nx is None:
+                Rs, Ns = self.Rs, self.Ns0
+            else:
+                _, Rs, Ns, _ = sweep.pack(self.B, R, Nx, self.A.shape[1])
+            out = sweep.lqr_sweep_packed(self.A, self.Bs, Qt, Rs, Ns, self.Sigma0, self.D3, self.widths)
+            if out is not None:
+                return out
+        if self._AB is None:
+            self._AB = [np.ascontiguousarray(np.hstack([self.A[t], self.B[t]])) for t in range(len(self.B))]
+        return lqr_sweep(self.A, self.B, Qt, R, self.Sigma0, self.D, self._AB, Nx)
+
+    def _fun_compiled(self, x: np.ndarray) -> tuple[float, np.ndarray]:
+        """:meth:`fun` with the bound groups' work compiled too (no input bounds, every group ``psd``).
+
+        The same arithmetic as :meth:`evaluate_x` + :meth:`fun` (:func:`hccbench.hcc.sweep.group_pre`,
+        :func:`~hccbench.hcc.sweep.group_post`), without a dozen numpy calls per group and evaluation.
+        """
+        Qt = self.Q.copy()
+        Ls = self._factors(x)
+        tr = 0.0
+        for g, L in zip(self.groups, Ls):
+            tr += sweep.group_pre(Qt, L, g.H, g.stages, self.ls)
+        V, K, S = self._sweep(Qt, self.R, None)
+        self.nevals += 1
+        rhs = 1.0 - self.backoff
+        gscale = -2.0 * self.ls / self.J0
+        grad = np.empty_like(x)
+        vals, lagr = [], 0.0
+        for g, L in zip(self.groups, Ls):
+            C, G, lg = sweep.group_post(S, L, g.H, g.stages, self.ls, gscale, rhs)
+            grad[g.sl] = G.ravel()
+            vals.append(C)
+            lagr += lg
+        self.last = (x.copy(), V - tr, K, S)
+        self.last_vals = vals
+        self.last_tr, self.last_J = tr, V - lagr
+        return -(V - rhs * tr) / self.J0, grad
+
     def fun(self, x: np.ndarray) -> tuple[float, np.ndarray]:
         """``f(x) = −g_δ(J_0 L Lᵀ)/J_0`` and its gradient ``−2 (H Σ Hᵀ − (1−δ) I) L`` per block."""
+        if self.compiled and self.all_psd:
+            return self._fun_compiled(x)
         V, tr, K, S, vals = self.evaluate_x(x)
         rhs = 1.0 - self.backoff
         grad = np.empty_like(x)
@@ -393,15 +460,43 @@ class DualProblem:
             for L, C in zip(self._factors(x, inputs=True), vals)
         )
         self.last = (x.copy(), V - tr, K, S)
+        self.last_vals = vals
         self.last_tr, self.last_J = tr, V - lagr
         return -(V - rhs * tr) / self.J0, grad
 
     def violation(self, S: np.ndarray, K: list[np.ndarray] | None = None) -> float:
-        """Largest ``λ_max(H Σ Hᵀ) − 1`` (trace: ``tr − 1``; input rows: variance − 1) over the bounds (unbacked)."""
-        v = -np.inf
-        for C in self._values(S, K):
-            v = max(v, float(np.linalg.eigvalsh(C)[:, -1].max()) - 1.0)
-        return float(v)
+        """Largest ``λ_max(H Σ Hᵀ) − 1`` (trace: ``tr − 1``; input rows: variance − 1) over the bounds (unbacked).
+
+        At the last evaluated point (``S``, ``K`` of :attr:`last`) the constraint values of that evaluation are
+        reused; 1 x 1 values need no eigenvalue solve.
+        """
+        vals = self.last_vals if self.last is not None and S is self.last[3] else self._values(S, K)
+        return max_eigenvalue(vals) - 1.0
+
+
+def max_eigenvalue(mats: Sequence[np.ndarray]) -> float:
+    """``max_j λ_max(C_j)`` over stacks of symmetric matrices (g, d, d), with eigenvalue solves only where needed.
+
+    Every ``λ_max(C_j)`` lies in ``[max_i C_j,ii, max_i Σ_k |C_j,ik|]`` (Rayleigh quotient, Gershgorin). The matrix
+    with the largest diagonal entry is solved first; its ``λ_max`` is a lower bound of the maximum, and only the
+    matrices whose Gershgorin bound reaches it can hold a larger one (exactly the same maximum; most bounds are
+    inactive, far inside, and skipped).
+    """
+    mats = [C for C in mats if C.shape[0]]
+    if not mats:
+        return -np.inf
+    diag = [np.einsum("gii->gi", C).max(axis=1) for C in mats]
+    k = int(np.argmax([d.max() for d in diag]))
+    j = int(np.argmax(diag[k]))
+    best = float(np.linalg.eigvalsh(mats[k][j])[-1]) if mats[k].shape[1] > 1 else float(mats[k][j, 0, 0])
+    for C in mats:
+        if C.shape[1] == 1:
+            best = max(best, float(C[:, 0, 0].max()))
+            continue
+        cand = C[np.abs(C).sum(axis=2).max(axis=1) >= best]
+        if cand.shape[0]:
+            best = max(best, float(np.linalg.eigvalsh(cand)[:, -1].max()))
+    return best
 
 
 def shift_multipliers(lams: Mapping[str, np.ndarray], k: int) -> dict[str, np.ndarray]:
