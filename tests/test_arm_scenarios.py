@@ -313,13 +313,13 @@ def test_two_sided_quantile_and_probability():
 def test_all_robots_suite_covers_every_robot_and_stack():
     """`all-robots` has every registered stack (hence every built-in robot), hcc on the torque-limited ones."""
     from hccbench import registry
-    from hccbench.suites import expand, get_suite
+    from hccbench.suites import DEFAULT_HCC_NAME, expand, get_suite
 
     plans = expand(get_suite("all-robots"))
     assert {p.stack.name for p in plans} == set(registry.names("tasks"))
     assert {p.stack.robot for p in plans} == set(registry.names("robots"))
     for p in plans:
         ctrls = {c.controller for c in p.cells}
-        assert {"osc", "hqp", "hcc-fast"} <= ctrls
+        assert {"osc", "hqp", DEFAULT_HCC_NAME} <= ctrls  # the recommended HCC (hccbench.suites.DEFAULT_HCC)
         assert ("hcc" in ctrls) == (p.stack.torque_limit is not None), p.stack.name
     assert {p.stack.name for p in plans if p.stack.torque_limit is not None} >= {f"{a}_torque" for a in ARMS}
