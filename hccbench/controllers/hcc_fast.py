@@ -19,21 +19,29 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from hccbench.conic import ACCURACY_LEVELS, SDPSolver, make_solver
+from hccbench.conic import SDPSolver
 from hccbench.controller import Policy
-from hccbench.controllers.perstage import PerStageController, chance_margin_option, chance_option, hierarchy_option
+from hccbench.controllers.perstage import (
+    PerStageController,
+    chance_margin_option,
+    chance_option,
+    fallback_accuracy_option,
+    fallback_option,
+    fallback_solver,
+    gap_tol_option,
+    hierarchy_option,
+    max_iter_option,
+)
 from hccbench.hcc import build
 from hccbench.hcc.perstage.dual import DUAL
 from hccbench.hcc.perstage.dual_solve import DualOptions
 from hccbench.hcc.perstage.options import SDPOptions
 from hccbench.hcc.perstage.results import stack_report
 from hccbench.hcc.perstage.stack import dual_levels, solve_stack
-from hccbench.settings import option, positive, positive_int
+from hccbench.settings import option, positive
 
 if TYPE_CHECKING:
     from hccbench.scenario import Scenario
-
-FALLBACKS = ("sdp", "none")
 
 
 @dataclass(frozen=True)
@@ -42,14 +50,12 @@ class HCCFastSettings:
 
     hierarchy: str | None = hierarchy_option()
     chance: str | None = chance_option()
-    fallback: str = option("sdp", "solve a level the dual cannot certify by the SDP", kind="str", choices=FALLBACKS)
-    accuracy: str = option("default", "the SDP fallback's accuracy level", kind="str", choices=ACCURACY_LEVELS)
+    fallback: str = fallback_option()
+    accuracy: str = fallback_accuracy_option()
     time_limit: float | None = option(None, "seconds for the whole stack", kind="float", check=positive,
                                       what="a positive number")  # fmt: skip
-    gap_tol: float = option(1e-6, "relative duality gap that certifies a level", kind="float", check=positive,
-                            what="a positive number")  # fmt: skip
-    max_iter: int = option(4000, "dual evaluations per back-off round", kind="int", check=positive_int,
-                           what="a positive integer")  # fmt: skip
+    gap_tol: float = gap_tol_option()
+    max_iter: int = max_iter_option()
     chance_margin: float | None = chance_margin_option()
 
 
@@ -67,9 +73,7 @@ class HCCFast(PerStageController):
         """Solve the stack by the dual method and build the policy; failures are a status, never raised."""
         s = self.config
         hierarchy = self.hierarchy(scenario)
-        fallback = None
-        if s.fallback == "sdp":
-            fallback = solver if solver is not None else make_solver("clarabel")
+        fallback = fallback_solver(s.fallback, solver)
         cfg = self.hcc_config(scenario)
         try:
             problem = build.problem(scenario, cfg)

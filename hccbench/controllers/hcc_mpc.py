@@ -52,9 +52,18 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from hccbench.conic import ACCURACY_LEVELS, SDPSolver, make_solver
+from hccbench.conic import SDPSolver
 from hccbench.controller import Policy
-from hccbench.controllers.perstage import PerStageController, chance_margin_option, chance_option
+from hccbench.controllers.perstage import (
+    PerStageController,
+    chance_margin_option,
+    chance_option,
+    fallback_accuracy_option,
+    fallback_option,
+    fallback_solver,
+    gap_tol_option,
+    max_iter_option,
+)
 from hccbench.hcc import build
 from hccbench.hcc.config import HCCConfig
 from hccbench.hcc.model import Problem
@@ -83,7 +92,6 @@ __all__ = [
     "time_summary",
 ]
 
-FALLBACKS = ("sdp", "none")
 MPC_HIERARCHIES = ("auto", "state")
 SPREADS = ("measured", "none")
 Multipliers = Mapping[str, np.ndarray]
@@ -106,14 +114,12 @@ class HCCMPCSettings:
     hierarchy: str | None = option(None, "higher levels fixed as state feedback (auto is state)", kind="str",
                                    choices=MPC_HIERARCHIES)  # fmt: skip
     chance: str | None = chance_option()
-    fallback: str = option("sdp", "solve a level the dual cannot certify by the SDP", kind="str", choices=FALLBACKS)
-    accuracy: str = option("default", "the SDP fallback's accuracy level", kind="str", choices=ACCURACY_LEVELS)
+    fallback: str = fallback_option()
+    accuracy: str = fallback_accuracy_option()
     time_limit: float | None = option(None, "seconds for the first solve", kind="float", check=positive,
                                       what="a positive number")  # fmt: skip
-    gap_tol: float = option(1e-6, "relative duality gap that certifies a level", kind="float", check=positive,
-                            what="a positive number")  # fmt: skip
-    max_iter: int = option(4000, "dual evaluations per back-off round", kind="int", check=positive_int,
-                           what="a positive integer")  # fmt: skip
+    gap_tol: float = gap_tol_option()
+    max_iter: int = max_iter_option()
     chance_margin: float | None = chance_margin_option()
 
 
@@ -411,9 +417,7 @@ class HCCMPC(PerStageController):
         """Solve the stack once from the initial distribution and return the receding policy (failures: status)."""
         s = self.config
         hierarchy = self.hierarchy(scenario)
-        fallback = None
-        if s.fallback == "sdp":
-            fallback = solver if solver is not None else make_solver("clarabel")
+        fallback = fallback_solver(s.fallback, solver)
         cfg = self.hcc_config(scenario)
         dopts, sopts = DualOptions(max_iter=s.max_iter, gap_tol=s.gap_tol), SDPOptions(accuracy=s.accuracy)
         try:

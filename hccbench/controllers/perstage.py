@@ -11,6 +11,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from hccbench.conic import ACCURACY_LEVELS, SDPSolver, make_solver
 from hccbench.controller import Controller, Policy, TaskPrediction
 from hccbench.hcc.config import CHANCE_FORMS, HCCConfig
 from hccbench.hcc.model import Problem
@@ -18,13 +19,14 @@ from hccbench.hcc.perstage.results import StackResult
 from hccbench.hcc.perstage.system import resolve_hierarchy
 from hccbench.hcc.report import SolveReport
 from hccbench.policies import AugmentedPolicy, StateFeedbackPolicy
-from hccbench.settings import fraction, option
+from hccbench.settings import fraction, option, positive, positive_int
 from hccbench.sim import BatchPolicy
 
 if TYPE_CHECKING:
     from hccbench.scenario import Scenario
 
 HIERARCHY_CHOICES = ("auto", "state", "noise")
+FALLBACKS = ("sdp", "none")
 
 
 def hierarchy_option() -> Any:
@@ -46,6 +48,35 @@ def chance_margin_option() -> Any:
     """The ``chance_margin`` setting (None: the stack's ``[hcc] chance_margin``)."""
     return option(None, "own chance bound factor when preserving", kind="float", check=fraction,
                   what="a number in (0, 1]")  # fmt: skip
+
+
+def fallback_option() -> Any:
+    """The ``fallback`` setting of the dual-method controllers (``hcc-fast``, ``hcc-mpc``)."""
+    return option("sdp", "solve a level the dual cannot certify by the SDP", kind="str", choices=FALLBACKS)
+
+
+def fallback_accuracy_option() -> Any:
+    """The ``accuracy`` setting of the SDP fallback."""
+    return option("default", "the SDP fallback's accuracy level", kind="str", choices=ACCURACY_LEVELS)
+
+
+def gap_tol_option() -> Any:
+    """The ``gap_tol`` setting: the relative duality gap that certifies a level of the dual method."""
+    return option(1e-6, "relative duality gap that certifies a level", kind="float", check=positive,
+                  what="a positive number")  # fmt: skip
+
+
+def max_iter_option() -> Any:
+    """The ``max_iter`` setting: dual evaluations per back-off round."""
+    return option(4000, "dual evaluations per back-off round", kind="int", check=positive_int,
+                  what="a positive integer")  # fmt: skip
+
+
+def fallback_solver(fallback: str, solver: SDPSolver | None) -> SDPSolver | None:
+    """The SDP back-end a dual-method level falls back to (``"sdp"``: the given one, else Clarabel; or None)."""
+    if fallback != "sdp":
+        return None
+    return solver if solver is not None else make_solver("clarabel")
 
 
 class PerStageController(Controller):
