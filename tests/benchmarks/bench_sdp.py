@@ -176,7 +176,8 @@ def _run(benchmark, scenario, formulation, backend, case, horizon, rounds, role,
     # slope target: a fraction of a second)
     if (limit is not None and total > limit) or (role == "default" and horizon >= 30):
         benchmark.extra_info["profile"] = _profile(lambda: ctrl.prepare(sc, solver))
-    assert res.status in ("ok", "inaccurate", "numerical_error", "infeasible"), res.status
+    # every recorded status of a prepare (hcc-sf reports "suboptimal" when its certified gap exceeds max_gap)
+    assert res.status in ("ok", "inaccurate", "numerical_error", "infeasible", "suboptimal"), res.status
     return res
 
 
