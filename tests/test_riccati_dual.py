@@ -68,16 +68,24 @@ def bound_price(info: dict) -> float:
     return (last["gap_rel"] - last["gap_backed_rel"]) * abs(last["cost"]) / last["backoff"]
 
 
-def sf_cost_rtol(fast_info: dict) -> float:
+def sf_cost_rtol(fast_info: dict, sf_info: dict | None = None) -> float:
     """Relative agreement of the dual's exact cost with hcc-sf's on one level.
 
     The dual's cost is above the optimum by at most its certified ``dual_gap``. hcc-sf accepts a point whose exact
     closed loop meets every bound to ``accept_tol`` (1e-4 relative, SDPOptions): a bound met only to ``δ`` moves
     the optimum by ``δ Σ tr Λ`` (the price of the bounds, :func:`bound_price`), and no less than ``δ J`` is claimed
     for the cost. Measured prices: DIPC N = 30 7 J and 14 J (task 1, 2), UR5 reach N = 10 0.5 J and 2.8 J.
+
+    A point hcc-sf accepted after a back-off re-solve (its own margined bounds tightened, docs/method.md §11) can be
+    costlier than that; hcc-sf then states its own certified gap ``g`` against a dual lower bound ``L``
+    (``L ≤ J* ≤ J_sf = L/(1 − g)``), so ``|J_sf − J_fast| ≤ g·J_sf + dual_gap·J_fast`` bounds the difference as
+    well. The larger of the two bounds is the one both methods guarantee.
     """
     price = bound_price(fast_info) / abs(fast_info["exact_cost"])
-    return fast_info["dual_gap"] + SDPOptions().accept_tol * max(1.0, price)
+    rtol = fast_info["dual_gap"] + SDPOptions().accept_tol * max(1.0, price)
+    if sf_info is not None and sf_info.get("gap") is not None:
+        rtol = max(rtol, fast_info["dual_gap"] + float(sf_info["gap"]))
+    return rtol
 
 
 @pytest.fixture(scope="module")
@@ -241,12 +249,12 @@ def test_arm_same_optimum_as_the_sdp_with_the_same_higher_gains():
     clar = sdp_levels(make_solver("clarabel"))
     one = solve_stack(problem, clar, ntasks=1)
     assert fast.tasks[0].info["exact_cost"] == pytest.approx(
-        one.tasks[0].info["exact_cost"], rel=sf_cost_rtol(fast.tasks[0].info)
+        one.tasks[0].info["exact_cost"], rel=sf_cost_rtol(fast.tasks[0].info, one.tasks[0].info)
     )
     two = solve_stack(problem, clar, given={0: (fast.tasks[0].K, fast.tasks[0].v)})
     assert two.status == "ok", two.message
     assert fast.tasks[1].info["exact_cost"] == pytest.approx(
-        two.tasks[1].info["exact_cost"], rel=sf_cost_rtol(fast.tasks[1].info)
+        two.tasks[1].info["exact_cost"], rel=sf_cost_rtol(fast.tasks[1].info, two.tasks[1].info)
     )
     assert fast.tasks[1].info["dual_value"] <= two.tasks[1].info["objective"] * (1 + 1e-4)
 

@@ -265,18 +265,23 @@ def test_arm_hcc(benchmark, get_scenario, case):
 
 # ---------------------------------------------------------------------------------------------- memory
 _MEM_SCRIPT = r"""
-import json, resource, sys, time
+import json, sys, time
 from hccbench import provenance, registry
 from hccbench.conic import make_solver
 from hccbench.scenario import build_scenario
 from hccbench.taskfile import resolve_task
 case, horizon, ctrl, backend = sys.argv[1], int(sys.argv[2]), sys.argv[3], sys.argv[4]
 sc = build_scenario(resolve_task(case).with_overrides(horizon=horizon))
-before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+def hwm_kib():
+    # VmHWM belongs to this process's address space, which exec made new; ru_maxrss is not reset by exec on
+    # Linux and reported the (8 GiB) pytest parent's peak in the run of 829562a
+    with open("/proc/self/status") as f:
+        return next(int(line.split()[1]) for line in f if line.startswith("VmHWM:"))
+before = hwm_kib()
 t = time.perf_counter()
 pol = registry.load("controllers", ctrl)().prepare(sc, make_solver(backend))
 print(json.dumps({"status": pol.status, "wall": time.perf_counter() - t, "rss_before_kib": before,
-                  "peak_kib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss}))
+                  "peak_kib": hwm_kib()}))
 """
 
 
@@ -286,7 +291,7 @@ print(json.dumps({"status": pol.status, "wall": time.perf_counter() - t, "rss_be
 )
 def test_peak_memory(benchmark, get_scenario, formulation, backend, case, horizon):
     """Peak resident memory of the largest cases (SDP size: hcc-sf Panda N = 30 has the most non-zeros, hcc
-    on the DIPC at N = 30 the largest cones), in a fresh subprocess (``ru_maxrss``)."""
+    on the DIPC at N = 30 the largest cones), in a fresh subprocess (its ``VmHWM``; ``ru_maxrss`` survives exec)."""
     out: dict = {}
 
     def run() -> None:
