@@ -52,6 +52,7 @@ from hccbench.document import Block, from_template, load_template, render_markdo
 from hccbench.fmt import MISSING, interval, number, with_ci
 from hccbench.hcc.report import SolveReport
 from hccbench.jsonable import dumps
+from hccbench.provenance import portable_text
 from hccbench.taskfile import TaskStack
 
 PROG = "python -m hccbench.scaling"
@@ -393,7 +394,7 @@ def stored_rows(
             {
                 "stack": c["task"],
                 "status": c["status"],
-                "message": (c.get("error") or "")[:300],
+                "message": portable_text(c.get("error") or "")[:300],  # no machine paths in a committed report
                 "prepare_time": float(c.get("prepare_time") or 0.0),
             }
         )
