@@ -15,7 +15,7 @@ limits (issue 7) are imposed as hcc-sf imposes them (:class:`hccbench.hcc.persta
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -33,11 +33,13 @@ from hccbench.controllers.perstage import (
     max_iter_option,
 )
 from hccbench.hcc import build
+from hccbench.hcc.model import Problem
 from hccbench.hcc.perstage.dual import DUAL
 from hccbench.hcc.perstage.dual_solve import DualOptions
 from hccbench.hcc.perstage.options import SDPOptions
-from hccbench.hcc.perstage.results import stack_report
+from hccbench.hcc.perstage.results import StackResult, stack_report
 from hccbench.hcc.perstage.stack import dual_levels, solve_stack
+from hccbench.hcc.report import SolveReport
 from hccbench.settings import option, positive
 
 if TYPE_CHECKING:
@@ -71,18 +73,33 @@ class HCCFast(PerStageController):
 
     def prepare(self, scenario: Scenario, solver: SDPSolver | None = None) -> Policy:
         """Solve the stack by the dual method and build the policy; failures are a status, never raised."""
-        s = self.config
-        hierarchy = self.hierarchy(scenario)
-        fallback = fallback_solver(s.fallback, solver)
-        cfg = self.hcc_config(scenario)
-        try:
-            problem = build.problem(scenario, cfg)
-            levels = dual_levels(DualOptions(max_iter=s.max_iter, gap_tol=s.gap_tol), fallback,
-                                 SDPOptions(accuracy=s.accuracy))  # fmt: skip
-            res = solve_stack(problem, levels, hierarchy=hierarchy, time_limit=s.time_limit)
-        except (np.linalg.LinAlgError, FloatingPointError, ValueError) as exc:
-            return self.failure("numerical_error", f"hcc-fast: {type(exc).__name__}: {exc}".splitlines()[0], hierarchy)
-        options = {"chance": cfg.chance, "preserve": cfg.preserve, "margin": cfg.margin,
-                   "chance_margin": cfg.chance_margin, "method": DUAL, "gap_tol": s.gap_tol}  # fmt: skip
-        report = stack_report(res, self.formulation, "" if fallback is None else fallback.spec, options)
+        out = solve_dual_stack(self, scenario, solver)
+        if isinstance(out, Policy):
+            return out
+        problem, res, report = out
         return self.policy(scenario, problem, res, report)
+
+
+def solve_dual_stack(
+    ctrl: PerStageController, scenario: Scenario, solver: SDPSolver | None, options: dict[str, Any] | None = None
+) -> Policy | tuple[Problem, StackResult, SolveReport]:
+    """The one-shot dual solve of ``hcc-fast`` and ``hcc-mpc``: problem, stack result and report, or a failure.
+
+    ``ctrl.config`` carries the dual-method settings (``fallback``, ``accuracy``, ``max_iter``, ``gap_tol``,
+    ``time_limit``); ``options`` are added to the report's options.
+    """
+    s = ctrl.config
+    hierarchy = ctrl.hierarchy(scenario)
+    fallback = fallback_solver(s.fallback, solver)
+    cfg = ctrl.hcc_config(scenario)
+    try:
+        problem = build.problem(scenario, cfg)
+        levels = dual_levels(DualOptions(max_iter=s.max_iter, gap_tol=s.gap_tol), fallback,
+                             SDPOptions(accuracy=s.accuracy))  # fmt: skip
+        res = solve_stack(problem, levels, hierarchy=hierarchy, time_limit=s.time_limit)
+    except (np.linalg.LinAlgError, FloatingPointError, ValueError) as exc:
+        return ctrl.failure("numerical_error", f"{ctrl.name}: {type(exc).__name__}: {exc}".splitlines()[0], hierarchy)
+    opts = {"chance": cfg.chance, "preserve": cfg.preserve, "margin": cfg.margin,
+            "chance_margin": cfg.chance_margin, "method": DUAL, "gap_tol": s.gap_tol, **(options or {})}  # fmt: skip
+    report = stack_report(res, ctrl.formulation, "" if fallback is None else fallback.spec, opts)
+    return problem, res, report

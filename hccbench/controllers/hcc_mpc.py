@@ -54,6 +54,7 @@ import numpy as np
 
 from hccbench.conic import SDPSolver
 from hccbench.controller import Policy
+from hccbench.controllers.hcc_fast import solve_dual_stack
 from hccbench.controllers.perstage import (
     PerStageController,
     chance_margin_option,
@@ -70,7 +71,7 @@ from hccbench.hcc.model import Problem
 from hccbench.hcc.perstage.dual import DUAL, shift_multipliers
 from hccbench.hcc.perstage.dual_solve import DualOptions
 from hccbench.hcc.perstage.options import SDPOptions
-from hccbench.hcc.perstage.results import StackResult, stack_report
+from hccbench.hcc.perstage.results import StackResult
 from hccbench.hcc.perstage.stack import dual_levels, solve_stack
 from hccbench.policies import StateFeedbackPolicy
 from hccbench.settings import option, positive, positive_int
@@ -416,23 +417,13 @@ class HCCMPC(PerStageController):
     def prepare(self, scenario: Scenario, solver: SDPSolver | None = None) -> Policy:
         """Solve the stack once from the initial distribution and return the receding policy (failures: status)."""
         s = self.config
-        hierarchy = self.hierarchy(scenario)
-        fallback = fallback_solver(s.fallback, solver)
-        cfg = self.hcc_config(scenario)
-        dopts, sopts = DualOptions(max_iter=s.max_iter, gap_tol=s.gap_tol), SDPOptions(accuracy=s.accuracy)
-        try:
-            problem = build.problem(scenario, cfg)
-            res = solve_stack(
-                problem, dual_levels(dopts, fallback, sopts), hierarchy=hierarchy, time_limit=s.time_limit
-            )
-        except (np.linalg.LinAlgError, FloatingPointError, ValueError) as exc:
-            return self.failure("numerical_error", f"hcc-mpc: {type(exc).__name__}: {exc}".splitlines()[0], hierarchy)
-        steps = resolve_steps(scenario.N, s.period, s.min_horizon)
-        options = {"chance": cfg.chance, "preserve": cfg.preserve, "margin": cfg.margin,
-                   "chance_margin": cfg.chance_margin, "method": DUAL, "gap_tol": s.gap_tol, "period": s.period,
-                   "min_horizon": s.min_horizon, "warm": s.warm, "spread": s.spread,
+        options = {"period": s.period, "min_horizon": s.min_horizon, "warm": s.warm, "spread": s.spread,
                    "relinearize": s.relinearize}  # fmt: skip
-        report = stack_report(res, self.formulation, "" if fallback is None else fallback.spec, options)
+        out = solve_dual_stack(self, scenario, solver, options)  # the one-shot solve, as hcc-fast's
+        if isinstance(out, Policy):
+            return out
+        problem, res, report = out
+        steps = resolve_steps(scenario.N, s.period, s.min_horizon)
         report.details["receding"] = {"steps": list(steps), "moments": "batch"}
         one_shot = self.policy(scenario, problem, res, report)
         if one_shot.status != "ok" or one_shot.policy is None:
@@ -441,6 +432,9 @@ class HCCMPC(PerStageController):
         info = report.to_json()
         log: dict[str, Any] = info["details"]["receding"]
         first = _Plan(0, one_shot.policy, [dict(t.multipliers) for t in res.tasks])
+        cfg, hierarchy = self.hcc_config(scenario), self.hierarchy(scenario)
+        fallback = fallback_solver(s.fallback, solver)
+        dopts, sopts = DualOptions(max_iter=s.max_iter, gap_tol=s.gap_tol), SDPOptions(accuracy=s.accuracy)
         policy = RecedingPolicy(scenario, cfg, hierarchy, first, steps, (dopts, fallback, sopts), s.warm, s.spread,
                                 s.relinearize, s.resolve_time_limit, log)  # fmt: skip
         log["resolves"] = []
